@@ -1,0 +1,6 @@
+"""Networks (plain nn.Modules): sparse UNet backbone and segmentation heads."""
+
+from insconv.models.segmentation import Heads, InsConvNet, SegmentationOutput
+from insconv.models.unet import ResidualBlock, SparseUNet, UNetLevel
+
+__all__ = ["Heads", "InsConvNet", "ResidualBlock", "SegmentationOutput", "SparseUNet", "UNetLevel"]

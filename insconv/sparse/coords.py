@@ -1,0 +1,121 @@
+"""Coordinate validation, packing of (batch, x, y, z) into sortable int64 keys, and lookup.
+
+Coordinates are int32 ``[N, 4]`` rows ``(batch, x, y, z)`` in voxel units of their level.
+A key packs a row into one int64 so that sorting keys sorts rows lexicographically;
+neighbour queries never cross the batch column.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+SPATIAL_BITS = 16
+SPATIAL_OFFSET = 1 << (SPATIAL_BITS - 1)  # x, y, z must lie in [-32768, 32767]
+MAX_BATCH = 1 << 15
+DENSE_GRID_MAX_CELLS = 1 << 25  # 128 MiB of int32: above this, lookups use binary search
+
+
+def check_coords(coords: Tensor, name: str = "coords") -> Tensor:
+    """Validate ``coords`` and return it as a contiguous int32 ``[N, 4]`` tensor.
+
+    Raises ``ValueError`` for a non-tensor, a non-integer dtype, a wrong shape, a negative
+    batch index or spatial values outside the packable range.
+    """
+    if not isinstance(coords, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(coords).__name__}")
+    if coords.dtype.is_floating_point or coords.dtype.is_complex or coords.dtype == torch.bool:
+        raise ValueError(f"{name} must have an integer dtype (int32), got {coords.dtype}")
+    if coords.dim() != 2 or coords.shape[1] != 4:
+        raise ValueError(f"{name} must have shape [N, 4] (batch, x, y, z), got {list(coords.shape)}")
+    if coords.numel():
+        if int(coords[:, 0].min()) < 0 or int(coords[:, 0].max()) >= MAX_BATCH:
+            raise ValueError(f"{name}[:, 0] (batch index) must lie in [0, {MAX_BATCH})")
+        lo, hi = int(coords[:, 1:].min()), int(coords[:, 1:].max())
+        if lo < -SPATIAL_OFFSET or hi >= SPATIAL_OFFSET:
+            raise ValueError(
+                f"{name}[:, 1:] spatial values must lie in [{-SPATIAL_OFFSET}, {SPATIAL_OFFSET}), "
+                f"got [{lo}, {hi}]"
+            )
+    return coords.to(torch.int32).contiguous()
+
+
+def pack_keys(coords: Tensor) -> Tensor:
+    """Pack int ``[..., 4]`` coordinates into int64 keys ``[...]`` (lexicographic order)."""
+    c = coords.to(torch.int64)
+    key = c[..., 0]
+    for d in range(1, 4):
+        key = (key << SPATIAL_BITS) | (c[..., d] + SPATIAL_OFFSET)
+    return key
+
+
+def unpack_keys(keys: Tensor) -> Tensor:
+    """Inverse of :func:`pack_keys`: int64 keys ``[M]`` -> int32 coords ``[M, 4]``."""
+    mask = (1 << SPATIAL_BITS) - 1
+    cols = []
+    k = keys
+    for _ in range(3):
+        cols.append((k & mask) - SPATIAL_OFFSET)
+        k = k >> SPATIAL_BITS
+    cols.append(k)
+    return torch.stack(cols[::-1], dim=1).to(torch.int32)
+
+
+class CoordIndex:
+    """Lookup structure over a set of unique coordinates ``[N, 4]``.
+
+    ``lookup(query)`` returns, for each query row, the row index of the equal coordinate or -1.
+    A dense int32 grid over the bounding box (padded by ``pad`` cells) is used when it has at
+    most ``DENSE_GRID_MAX_CELLS`` cells, otherwise binary search over sorted keys. Both are
+    deterministic and device-agnostic.
+    """
+
+    def __init__(self, coords: Tensor, pad: int = 1) -> None:
+        self.n = coords.shape[0]
+        self.device = coords.device
+        self._grid: Tensor | None = None
+        self._keys: Tensor | None = None
+        self._order: Tensor | None = None
+        if self.n == 0:
+            return
+        c = coords.to(torch.int64)
+        lo = c.min(dim=0).values
+        hi = c.max(dim=0).values
+        lo[1:] -= pad
+        hi[1:] += pad
+        dims = (hi - lo + 1).tolist()
+        cells = dims[0] * dims[1] * dims[2] * dims[3]
+        if cells <= DENSE_GRID_MAX_CELLS:
+            self._lo = lo
+            self._dims = torch.tensor(dims, device=self.device, dtype=torch.int64)
+            self._strides = torch.tensor(
+                [dims[1] * dims[2] * dims[3], dims[2] * dims[3], dims[3], 1],
+                device=self.device, dtype=torch.int64,
+            )
+            grid = torch.full((cells,), -1, dtype=torch.int32, device=self.device)
+            grid[self._flat(c)] = torch.arange(self.n, dtype=torch.int32, device=self.device)
+            self._grid = grid
+        else:
+            keys = pack_keys(c)
+            self._keys, self._order = torch.sort(keys)
+
+    def _flat(self, c: Tensor) -> Tensor:
+        return ((c - self._lo) * self._strides).sum(dim=-1)
+
+    def lookup(self, query: Tensor) -> Tensor:
+        """Row index (int64) of each query coordinate ``[..., 4]``, -1 where absent."""
+        shape = query.shape[:-1]
+        if self.n == 0 or query.numel() == 0:
+            return torch.full(shape, -1, dtype=torch.int64, device=query.device)
+        q = query.to(torch.int64)
+        if self._grid is not None:
+            rel = q - self._lo
+            inside = ((rel >= 0) & (rel < self._dims)).all(dim=-1)
+            flat = (rel * self._strides).sum(dim=-1)
+            flat = torch.where(inside, flat, torch.zeros_like(flat))
+            found = self._grid[flat].to(torch.int64)
+            return torch.where(inside, found, torch.full_like(found, -1))
+        keys = pack_keys(q)
+        pos = torch.searchsorted(self._keys, keys).clamp_(max=self.n - 1)
+        hit = self._keys[pos] == keys
+        return torch.where(hit, self._order[pos], torch.full_like(pos, -1))

@@ -1,0 +1,1 @@
+"""Task functions called by the thin entry points (train.py, eval.py, export/)."""
