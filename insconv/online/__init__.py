@@ -1,0 +1,1 @@
+"""Online segmentation: per-frame pipeline, input selection, clustering, instance and semantic fusion."""
