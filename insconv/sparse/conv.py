@@ -1,19 +1,361 @@
-"""Gather-GEMM-scatter sparse convolution with autograd.
+"""Sparse convolution with autograd: output rows grouped by neighbour pattern, gather + GEMM.
 
 For every kernel offset ``k`` with pairs ``(i, o)``: ``out[o] += feats[i] @ weight[k]``.
-Offsets are visited in a fixed order and an output row appears at most once per offset,
-so the result is bitwise reproducible for any thread count and on CUDA.
+
+Execution plan (built once per :class:`KernelMap` and cached on it). Output rows are grouped
+by their *pattern*, the set of offsets they have a pair in. On surfaces a few dozen patterns
+cover almost every row, so for a group with pattern ``(k_1..k_s)`` the conv is one dense
+GEMM: the gathered input rows ``[n, s * C_in]`` (an im2col holding only existing pairs)
+times the stacked weights ``weight[k_1..k_s]`` ``[s * C_in, C_out]``, written straight into
+the output. There is no scatter-add and every product is a real pair. Rows of rare patterns
+(groups below :data:`MIN_GROUP_ROWS`) take the classic per-offset gather-GEMM-scatter path.
+A final row permutation restores the map's output order.
+
+Determinism: the plan, the chunking and the summation order depend only on the map and the
+shapes, never on the thread count. Reductions inside BLAS are the one place where a library
+may split work by thread (MKL splits long reductions across threads), so every GEMM here
+reduces over at most :data:`CPU_MAX_REDUCTION` terms per call and longer reductions are
+accumulated call by call in a fixed order. Per-offset scatters never see a repeated row
+(one row per offset), so no result depends on the order of atomic adds on CUDA.
 """
 
 from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from insconv.sparse.kernel_map import KernelMap
 
+MIN_GROUP_ROWS = 32
+"""Patterns with fewer output rows go through the per-offset path."""
+MIN_PLAN_PAIRS = 4096
+"""Maps with fewer pairs skip pattern grouping (the plan would cost more than it saves)."""
+MAX_PATTERN_OFFSETS = 62
+"""Pattern grouping needs one bit per offset in an int64 (k <= 3 kernels; k = 5 is per-offset)."""
+CPU_CHUNK_BYTES = 1 << 19
+"""Bytes of one gathered chunk on CPU: the chunk and its GEMM output stay in L2."""
+CUDA_CHUNK_BYTES = 1 << 28
+CPU_MAX_REDUCTION = 512
+"""Longest reduction per fp32 / fp64 BLAS call on CPU, for GEMMs of >= 16 rows and >= 2 columns.
+
+MKL chooses its reduction blocking by thread count once a reduction exceeds several hundred
+terms (measured on this project's machine: results differ between 1 and 2 threads from 864
+terms up), and splits even short reductions of GEMMs with very few rows or one column. Below
+these limits results are identical for any thread count; longer reductions run as a fixed
+sequence of calls."""
+CPU_MAX_REDUCTION_FEW_ROWS = 64
+"""The same for GEMMs with fewer than 16 rows or a single column."""
+CPU_HALF_MAX_REDUCTION = 576
+"""bf16 / fp16 GEMMs (oneDNN) are thread-count invariant when their row count is a multiple of
+:data:`CPU_HALF_ROW_MULTIPLE` and the reduction is at most this long (measured); other half
+precision GEMMs are computed in fp32."""
+CPU_HALF_ROW_MULTIPLE = 64
+WORKSPACE_MAX_BYTES = 1 << 30
+"""Largest plan-order output kept as a reusable per-thread CPU workspace (avoids page faults)."""
+
+
+@dataclass
+class _Group:
+    offsets: Tensor  # int64 [s]: weight offset of each im2col column block
+    s: int
+    row_start: int  # first plan row of the group
+    rows: int
+    gidx_start: int  # gidx[gidx_start : gidx_start + rows * s]: the group's im2col index
+
+
+@dataclass
+class _Plan:
+    n_in: int
+    n_out: int
+    kernel_volume: int
+    groups: list[_Group]
+    gidx: Tensor  # input row of each grouped pair, row-major im2col order
+    rows: Tensor | None  # int64: output row of each plan row (None: plan order = map order)
+    inv: Tensor | None  # plan row of each output row
+    dense_rows: int  # plan rows [0, dense_rows) are grouped, the rest go per offset
+    left_in: Tensor  # per-offset pairs of the remaining rows, CSR by offset ...
+    left_out: Tensor  # ... their output as position among the remaining rows ...
+    left_out_rows: Tensor  # ... and as output row of the map
+    left_slices: list[tuple[int, int, int]]  # (weight offset, start, end)
+
+    def mirrored(self) -> _Plan:
+        """The plan of the transposed map of a symmetric (full submanifold) map.
+
+        Offset k of the transpose holds the pairs of offset K-1-k, so the rows, groups and
+        gather indices are the same and only the weight offsets are mirrored.
+        """
+        last = self.kernel_volume - 1
+        groups = [_Group(last - g.offsets, g.s, g.row_start, g.rows, g.gidx_start) for g in self.groups]
+        slices = [(last - k, s, e) for k, s, e in self.left_slices]
+        return _Plan(self.n_in, self.n_out, self.kernel_volume, groups, self.gidx, self.rows,
+                     self.inv, self.dense_rows, self.left_in, self.left_out, self.left_out_rows, slices)
+
+
+def _index_dtype(n: int, device: torch.device) -> torch.dtype:
+    # int32 gather indices halve index traffic on CPU; index_select accepts both.
+    return torch.int32 if device.type == "cpu" and n < 2**31 else torch.int64
+
+
+def _slices(counts) -> list[tuple[int, int, int]]:
+    out, start = [], 0
+    for k, c in enumerate(counts):
+        if c:
+            out.append((k, start, start + c))
+        start += c
+    return out
+
+
+def _build_plan(kmap: KernelMap) -> _Plan:
+    dev = kmap.device
+    kv, n_out, p = kmap.kernel_volume, kmap.n_out, kmap.num_pairs
+    idt = _index_dtype(max(kmap.n_in, n_out), dev)
+    table = kmap._cache.pop("table", None)
+    pattern = kmap._cache.pop("pattern", None)
+    if p < MIN_PLAN_PAIRS or kv > MAX_PATTERN_OFFSETS or n_out == 0:
+        return _Plan(kmap.n_in, n_out, kv, [], kmap.in_idx.new_zeros(0, dtype=idt), None, None, 0,
+                     kmap.in_idx.to(idt), kmap.out_idx, kmap.out_idx, kmap.offset_slices())
+    if table is None:  # rebuild the neighbour table [K, n_out] from the pairs
+        k_of_pair = kmap.offset_of_pairs()
+        table = torch.full((kv * n_out,), -1, dtype=torch.int32, device=dev)
+        table[k_of_pair * n_out + kmap.out_idx] = kmap.in_idx.to(torch.int32)
+        table = table.view(kv, n_out)
+    if pattern is None:
+        pattern = torch.zeros(n_out, dtype=torch.int64, device=dev)
+        for k in range(kv):
+            pattern |= (table[k] >= 0).to(torch.int64) << k
+    sorted_pattern, order = torch.sort(pattern, stable=True)
+    patterns, sizes = torch.unique_consecutive(sorted_pattern, return_counts=True)
+    dense = (sizes >= MIN_GROUP_ROWS) & (patterns != 0)
+    row_dense = torch.repeat_interleave(dense, sizes)
+    rows = torch.cat([order[row_dense], order[~row_dense]])
+    dense_rows = int(row_dense.sum())
+    td = table.index_select(1, rows[:dense_rows])  # [K, dense_rows], rows in plan order
+    groups: list[_Group] = []
+    parts = []
+    row_start = gidx_start = 0
+    for pat, size in zip(patterns[dense].tolist(), sizes[dense].tolist()):
+        offs = [k for k in range(kv) if (pat >> k) & 1]
+        offsets = torch.tensor(offs, dtype=torch.int64, device=dev)
+        block = td[:, row_start : row_start + size].index_select(0, offsets)  # [s, rows]
+        parts.append(block.t().reshape(-1))  # row-major im2col order
+        groups.append(_Group(offsets, len(offs), row_start, size, gidx_start))
+        row_start += size
+        gidx_start += size * len(offs)
+    gidx = torch.cat(parts).to(idt) if parts else table.new_zeros(0).to(idt)
+    left_rows = rows[dense_rows:]
+    tl = table.index_select(1, left_rows)  # [K, rest]
+    ins, outs, counts = [], [], []
+    for k in range(kv):
+        o = (tl[k] >= 0).nonzero().squeeze(1)
+        outs.append(o)
+        ins.append(tl[k].index_select(0, o))
+        counts.append(o.numel())
+    left_out = torch.cat(outs)
+    inv = torch.empty_like(rows)
+    inv[rows] = torch.arange(n_out, device=dev)
+    return _Plan(kmap.n_in, n_out, kv, groups, gidx, rows, inv.to(idt), dense_rows,
+                 torch.cat(ins).to(idt), left_out, left_rows[left_out], _slices(counts))
+
+
+def conv_plan(kmap: KernelMap) -> _Plan:
+    """The execution plan of ``kmap`` (built on first use, then cached on the map)."""
+    plan = kmap._cache.get("plan")
+    if plan is None:
+        origin = kmap._cache.get("transpose_of")
+        src = origin() if origin is not None else None
+        if src is not None and src._cache.get("symmetric"):
+            plan = conv_plan(src).mirrored()
+        else:
+            plan = _build_plan(kmap)
+        kmap._cache["plan"] = plan
+    return plan
+
+
+def _is_half(dtype: torch.dtype) -> bool:
+    return dtype in (torch.bfloat16, torch.float16)
+
+
+def _mm(a: Tensor, b: Tensor, out: Tensor, accumulate: bool = False) -> None:
+    """``out (+)= a @ b`` with results independent of the thread count.
+
+    The reduction is split into a fixed sequence of blocks (see :data:`CPU_MAX_REDUCTION`);
+    half-precision products whose shape is not known to be thread-count invariant are computed
+    in fp32. ``out`` may be wider than ``a`` / ``b`` (fp32 accumulation of bf16 products).
+    """
+    rows, kdim, cols = a.shape[0], a.shape[1], b.shape[1]
+    if kdim == 0 or rows == 0:
+        if not accumulate:
+            out.zero_()
+        return
+    if a.device.type != "cpu":
+        step = kdim  # cuBLAS results do not depend on a host thread count
+    elif _is_half(a.dtype):
+        if rows % CPU_HALF_ROW_MULTIPLE or cols < 2:
+            a, b = a.float(), b.float()
+            step = CPU_MAX_REDUCTION if rows >= 16 and cols >= 2 else CPU_MAX_REDUCTION_FEW_ROWS
+        else:
+            step = CPU_HALF_MAX_REDUCTION
+    else:
+        step = CPU_MAX_REDUCTION if rows >= 16 and cols >= 2 else CPU_MAX_REDUCTION_FEW_ROWS
+    same = out.dtype == a.dtype
+    for s in range(0, kdim, step):
+        e = min(s + step, kdim)
+        ab, bb = (a, b) if e - s == kdim else (a[:, s:e], b[s:e])
+        if same:
+            if s == 0 and not accumulate:
+                torch.mm(ab, bb, out=out)
+            else:
+                out.addmm_(ab, bb)
+        elif s == 0 and not accumulate:
+            out.copy_(torch.mm(ab, bb))
+        else:
+            out.add_(torch.mm(ab, bb))
+
+
+def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float32 if _is_half(dtype) else dtype
+
+
+def _chunk_rows(width: int, dtype: torch.dtype, device: torch.device) -> int:
+    budget = CPU_CHUNK_BYTES if device.type == "cpu" else CUDA_CHUNK_BYTES
+    rows = max(16, budget // (max(width, 1) * torch.empty(0, dtype=dtype).element_size()))
+    if device.type == "cpu" and _is_half(dtype):
+        rows = max(CPU_HALF_ROW_MULTIPLE, rows - rows % CPU_HALF_ROW_MULTIPLE)
+    return rows
+
+
+_workspace = threading.local()
+
+
+def _plan_order_buffer(n: int, c: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[n, c]`` scratch for results in plan order: a reused per-thread buffer on CPU.
+
+    Fresh multi-megabyte CPU allocations are paid in page faults on every call; CUDA has a
+    caching allocator already.
+    """
+    size = n * c
+    nbytes = size * torch.empty(0, dtype=dtype).element_size()
+    if device.type != "cpu" or nbytes > WORKSPACE_MAX_BYTES:
+        return torch.empty(n, c, dtype=dtype, device=device)
+    store = getattr(_workspace, "buffers", None)
+    if store is None:
+        store = _workspace.buffers = {}
+    buf = store.get(dtype)
+    if buf is None or buf.numel() < size:
+        buf = store[dtype] = torch.empty(size, dtype=dtype)
+    return buf[:size].view(n, c)
+
+
+def release_workspace() -> None:
+    """Free this thread's CPU scratch buffers (they are rebuilt on the next conv)."""
+    _workspace.buffers = {}
+
+
+def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
+    """Plan execution: ``[n_in, C_in] -> [n_out, C_out]`` (no autograd, dtype of ``feats``).
+
+    ``weight`` ``[K, C_in, C_out]`` may be a non-contiguous view (the transposed weights of
+    the backward pass): only small per-group copies of it are made.
+    """
+    cin, cout = weight.shape[1], weight.shape[2]
+    dev, dt = feats.device, feats.dtype
+    if cin == 0 or cout == 0 or plan.n_in == 0 or plan.n_out == 0:
+        return torch.zeros(plan.n_out, cout, dtype=dt, device=dev)
+    if plan.rows is None:
+        outp = None
+    else:
+        outp = _plan_order_buffer(plan.n_out, cout, dt, dev)
+    gbuf = None
+    for g in plan.groups:
+        width = g.s * cin
+        wg = weight.index_select(0, g.offsets).reshape(width, cout)
+        step = _chunk_rows(width, dt, dev)
+        span = min(step, g.rows)
+        if _is_half(dt) and dev.type == "cpu":  # half GEMMs run on whole multiples of 64 rows
+            span += -span % CPU_HALF_ROW_MULTIPLE
+        if gbuf is None or gbuf.numel() < span * width:
+            gbuf = torch.zeros(span * width, dtype=dt, device=dev)
+        for a in range(0, g.rows, step):
+            r = min(step, g.rows - a)
+            lo = g.gidx_start + a * g.s
+            torch.index_select(feats, 0, plan.gidx[lo : lo + r * g.s], out=gbuf[: r * width].view(r * g.s, cin))
+            if _is_half(dt) and dev.type == "cpu" and r % CPU_HALF_ROW_MULTIPLE:
+                # pad to whole row blocks; the extra rows hold stale (finite) data and are dropped
+                rp = r + (-r % CPU_HALF_ROW_MULTIPLE)
+                res = torch.empty(rp, cout, dtype=dt, device=dev)
+                _mm(gbuf[: rp * width].view(rp, width), wg, res)
+                outp[g.row_start + a : g.row_start + a + r] = res[:r]
+            else:
+                _mm(gbuf[: r * width].view(r, width), wg, outp[g.row_start + a : g.row_start + a + r])
+    if plan.dense_rows < plan.n_out:
+        acc_dt = _acc_dtype(dt)
+        n_left = plan.n_out - plan.dense_rows
+        if plan.rows is None and acc_dt == dt:
+            acc = out = torch.zeros(plan.n_out, cout, dtype=dt, device=dev)
+        else:
+            acc = torch.zeros(n_left, cout, dtype=acc_dt, device=dev)
+        for k, s, e in plan.left_slices:
+            part = torch.empty(e - s, cout, dtype=acc_dt, device=dev)
+            _mm(feats.index_select(0, plan.left_in[s:e]), weight[k].contiguous(), part)
+            acc.index_add_(0, plan.left_out[s:e], part)
+        if plan.rows is None:
+            return acc.to(dt)
+        outp[plan.dense_rows :] = acc
+    out = torch.empty(plan.n_out, cout, dtype=dt, device=dev)
+    torch.index_select(outp, 0, plan.inv, out=out)
+    return out
+
+
+def _weight_grad(feats: Tensor, grad_out: Tensor, plan: _Plan) -> Tensor:
+    """``dW[k] = sum over pairs (i, o) of k of feats[i]^T grad_out[o]``: ``[K, C_in, C_out]``.
+
+    Accumulates in float32 for bf16 / fp16 inputs (the caller casts the result).
+    """
+    cin, cout = feats.shape[1], grad_out.shape[1]
+    dev, dt = feats.device, feats.dtype
+    acc_dt = _acc_dtype(dt)
+    gw = torch.zeros(plan.kernel_volume, cin, cout, dtype=acc_dt, device=dev)
+    if cin == 0 or cout == 0:
+        return gw
+    gbuf = obuf = None
+    for g in plan.groups:
+        width = g.s * cin
+        stack = torch.zeros(width, cout, dtype=acc_dt, device=dev)
+        step = min(_chunk_rows(width, dt, dev), g.rows)
+        if gbuf is None or gbuf.numel() < step * width:
+            gbuf = torch.empty(step * width, dtype=dt, device=dev)
+        if obuf is None or obuf.numel() < step * cout:
+            obuf = torch.empty(step * cout, dtype=dt, device=dev)
+        for a in range(0, g.rows, step):
+            r = min(step, g.rows - a)
+            lo = g.gidx_start + a * g.s
+            gathered = gbuf[: r * width].view(r * g.s, cin)
+            torch.index_select(feats, 0, plan.gidx[lo : lo + r * g.s], out=gathered)
+            rows = obuf[: r * cout].view(r, cout)
+            torch.index_select(grad_out, 0, plan.rows[g.row_start + a : g.row_start + a + r], out=rows)
+            a_t = gathered.view(r, width).t()
+            if _is_half(dt):  # long reductions: fp32 products, fp32 accumulation
+                a_t, rows = a_t.float(), rows.float()
+            _mm(a_t, rows, stack, accumulate=True)
+        gw.index_add_(0, g.offsets, stack.view(g.s, cin, cout))
+    for k, s, e in plan.left_slices:
+        a_rows = feats.index_select(0, plan.left_in[s:e]).to(acc_dt)
+        b_rows = grad_out.index_select(0, plan.left_out_rows[s:e]).to(acc_dt)
+        if cin >= 16 or cin >= cout:  # the long reduction wants the larger side as GEMM rows
+            _mm(a_rows.t(), b_rows, gw[k], accumulate=True)
+        else:
+            tmp = torch.zeros(cout, cin, dtype=acc_dt, device=dev)
+            _mm(b_rows.t(), a_rows, tmp, accumulate=True)
+            gw[k] += tmp.t()
+    return gw
+
 
 def _check(feats: Tensor, weight: Tensor, kmap: KernelMap) -> None:
+    if not isinstance(feats, Tensor) or not isinstance(weight, Tensor):
+        raise ValueError("feats and weight must be torch.Tensors")
     if weight.dim() != 3 or weight.shape[0] != kmap.kernel_volume:
         raise ValueError(
             f"weight must have shape [K={kmap.kernel_volume}, C_in, C_out], got {list(weight.shape)}"
@@ -27,37 +369,25 @@ def _check(feats: Tensor, weight: Tensor, kmap: KernelMap) -> None:
             f"feats ({feats.device}), weight ({weight.device}) and kernel map ({kmap.in_idx.device}) "
             "must be on one device"
         )
+    if not feats.dtype.is_floating_point:
+        raise ValueError(f"feats must be floating point, got {feats.dtype}")
 
 
 def gather_gemm_scatter(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     """``out [n_out, C_out] = sum_k scatter(gather(feats, in_k) @ weight[k], out_k)`` (no autograd).
 
-    bf16 inputs accumulate into a float32 buffer; the result has the dtype of ``feats``.
+    bf16 products accumulate in float32 inside each GEMM; the result has the dtype of ``feats``.
     """
-    acc_dtype = torch.float32 if feats.dtype in (torch.bfloat16, torch.float16) else feats.dtype
     w = weight.to(feats.dtype)
-    out = torch.zeros(kmap.n_out, weight.shape[2], dtype=acc_dtype, device=feats.device)
-    if kmap.identity is not None and kmap.counts[kmap.identity]:
-        out += (feats @ w[kmap.identity]).to(acc_dtype)
-    for k, s, e in kmap.offset_slices():
-        if k == kmap.identity:
-            continue
-        part = feats.index_select(0, kmap.in_idx[s:e]) @ w[k]
-        out.index_add_(0, kmap.out_idx[s:e], part.to(acc_dtype))
-    return out.to(feats.dtype)
+    return _run(feats.contiguous(), w, conv_plan(kmap))
 
 
 def weight_gradient(feats: Tensor, grad_out: Tensor, kmap: KernelMap, kernel_volume: int) -> Tensor:
-    """``dW[k] = feats[in_k]^T @ grad_out[out_k]``: ``[K, C_in, C_out]``."""
-    gw = feats.new_zeros(kernel_volume, feats.shape[1], grad_out.shape[1])
-    for k, s, e in kmap.offset_slices():
-        if k == kmap.identity:
-            torch.mm(feats.t(), grad_out, out=gw[k])
-        else:
-            a = feats.index_select(0, kmap.in_idx[s:e])
-            b = grad_out.index_select(0, kmap.out_idx[s:e])
-            torch.mm(a.t(), b, out=gw[k])
-    return gw
+    """``dW[k] = feats[in_k]^T @ grad_out[out_k]``: ``[K, C_in, C_out]`` (dtype of ``feats``)."""
+    if kernel_volume != kmap.kernel_volume:
+        raise ValueError(f"kernel_volume {kernel_volume} does not match the map ({kmap.kernel_volume})")
+    gw = _weight_grad(feats.contiguous(), grad_out.to(feats.dtype).contiguous(), conv_plan(kmap))
+    return gw.to(feats.dtype)
 
 
 class _SparseConvFn(torch.autograd.Function):
@@ -65,19 +395,19 @@ class _SparseConvFn(torch.autograd.Function):
     def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
         ctx.kmap = kmap
         ctx.save_for_backward(feats, weight)
-        return gather_gemm_scatter(feats, weight, kmap)
+        return _run(feats, weight, conv_plan(kmap))
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         feats, weight = ctx.saved_tensors
         kmap: KernelMap = ctx.kmap
-        grad_out = grad_out.contiguous()
+        grad_out = grad_out.to(feats.dtype).contiguous()
         grad_feats = grad_weight = None
         if ctx.needs_input_grad[0]:
-            grad_feats = gather_gemm_scatter(grad_out, weight.transpose(1, 2), kmap.transpose())
+            t = kmap.transpose()
+            grad_feats = _run(grad_out, weight.transpose(1, 2), conv_plan(t))
         if ctx.needs_input_grad[1]:
-            grad_weight = weight_gradient(feats.to(grad_out.dtype), grad_out, kmap, kmap.kernel_volume)
-            grad_weight = grad_weight.to(weight.dtype)
+            grad_weight = _weight_grad(feats, grad_out, conv_plan(kmap)).to(weight.dtype)
         return grad_feats, grad_weight, None
 
 
@@ -86,8 +416,15 @@ def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap, bias: Tensor | N
 
     weight: ``[K, C_in, C_out]`` where offset ``k`` follows :func:`kernel_offsets` order.
     An empty input or map gives a zero-row (or all-bias) output; it never raises for emptiness.
+    Under ``torch.autocast`` the conv runs in the autocast dtype (bf16 on CPU).
     """
     _check(feats, weight, kmap)
+    if bias is not None:
+        if not isinstance(bias, Tensor) or bias.shape != (weight.shape[2],):
+            raise ValueError(f"bias must have shape [{weight.shape[2]}]")
+        if bias.device != feats.device:
+            raise ValueError(f"bias is on {bias.device} but feats on {feats.device}")
+    feats = feats.contiguous()
     if torch.is_autocast_enabled(feats.device.type):
         dtype = torch.get_autocast_dtype(feats.device.type)
         feats, weight = feats.to(dtype), weight.to(dtype)

@@ -28,6 +28,8 @@ def check_coords(coords: Tensor, name: str = "coords") -> Tensor:
         raise ValueError(f"{name} must have an integer dtype (int32), got {coords.dtype}")
     if coords.dim() != 2 or coords.shape[1] != 4:
         raise ValueError(f"{name} must have shape [N, 4] (batch, x, y, z), got {list(coords.shape)}")
+    if coords.device.type == "meta":
+        raise ValueError(f"{name} is on the meta device: its values cannot be validated")
     if coords.numel():
         if int(coords[:, 0].min()) < 0 or int(coords[:, 0].max()) >= MAX_BATCH:
             raise ValueError(f"{name}[:, 0] (batch index) must lie in [0, {MAX_BATCH})")
@@ -67,12 +69,14 @@ class CoordIndex:
     ``lookup(query)`` returns, for each query row, the row index of the equal coordinate or -1.
     A dense int32 grid over the bounding box (padded by ``pad`` cells) is used when it has at
     most ``DENSE_GRID_MAX_CELLS`` cells, otherwise binary search over sorted keys. Both are
-    deterministic and device-agnostic.
+    deterministic and device-agnostic. Queries outside the packable coordinate range (or with a
+    batch index outside ``[0, MAX_BATCH)``) are never found.
     """
 
     def __init__(self, coords: Tensor, pad: int = 1) -> None:
         self.n = coords.shape[0]
         self.device = coords.device
+        self.pad = int(pad)
         self._grid: Tensor | None = None
         self._keys: Tensor | None = None
         self._order: Tensor | None = None
@@ -81,23 +85,29 @@ class CoordIndex:
         c = coords.to(torch.int64)
         lo = c.min(dim=0).values
         hi = c.max(dim=0).values
-        lo[1:] -= pad
-        hi[1:] += pad
+        self._core_lo, self._core_hi = lo.clone(), hi.clone()
+        lo[1:] -= self.pad
+        hi[1:] += self.pad
         dims = (hi - lo + 1).tolist()
         cells = dims[0] * dims[1] * dims[2] * dims[3]
         if cells <= DENSE_GRID_MAX_CELLS:
             self._lo = lo
             self._dims = torch.tensor(dims, device=self.device, dtype=torch.int64)
-            self._strides = torch.tensor(
-                [dims[1] * dims[2] * dims[3], dims[2] * dims[3], dims[3], 1],
-                device=self.device, dtype=torch.int64,
-            )
+            strides = [dims[1] * dims[2] * dims[3], dims[2] * dims[3], dims[3], 1]
+            self._strides = torch.tensor(strides, device=self.device, dtype=torch.int64)
+            # Flat cell numbers fit int32 unless the grid is huge (only if the limit is raised).
+            self._flat_dtype = torch.int32 if cells < 2**31 else torch.int64
             grid = torch.full((cells,), -1, dtype=torch.int32, device=self.device)
             grid[self._flat(c)] = torch.arange(self.n, dtype=torch.int32, device=self.device)
             self._grid = grid
         else:
             keys = pack_keys(c)
             self._keys, self._order = torch.sort(keys)
+
+    @property
+    def uses_dense_grid(self) -> bool:
+        """True when lookups go through the dense grid (False: binary search, or empty)."""
+        return self._grid is not None
 
     def _flat(self, c: Tensor) -> Tensor:
         return ((c - self._lo) * self._strides).sum(dim=-1)
@@ -115,7 +125,34 @@ class CoordIndex:
             flat = torch.where(inside, flat, torch.zeros_like(flat))
             found = self._grid[flat].to(torch.int64)
             return torch.where(inside, found, torch.full_like(found, -1))
-        keys = pack_keys(q)
+        # Out-of-range fields would spill into their neighbours when packed: mask them first.
+        packable = (q[..., 1:] >= -SPATIAL_OFFSET).all(dim=-1) & (q[..., 1:] < SPATIAL_OFFSET).all(dim=-1)
+        packable &= (q[..., 0] >= 0) & (q[..., 0] < MAX_BATCH)
+        keys = pack_keys(torch.where(packable[..., None], q, torch.zeros_like(q)))
         pos = torch.searchsorted(self._keys, keys).clamp_(max=self.n - 1)
-        hit = self._keys[pos] == keys
+        hit = (self._keys[pos] == keys) & packable
         return torch.where(hit, self._order[pos], torch.full_like(pos, -1))
+
+    def neighbours(self, base: Tensor, offsets: Tensor) -> Tensor:
+        """Neighbour table ``[K, M]`` int32: row of ``base[m] + (0, *offsets[k])`` or -1.
+
+        ``base`` int ``[M, 4]``; ``offsets`` int ``[K, 3]`` spatial offsets. When the dense grid
+        is in use, ``base`` lies inside the indexed bounding box and every offset stays within
+        the padding, each offset is one flat-index gather (no per-query bounds checks).
+        """
+        k, m = offsets.shape[0], base.shape[0]
+        out = torch.full((k, m), -1, dtype=torch.int32, device=base.device)
+        if self.n == 0 or m == 0 or k == 0:
+            return out
+        b = base.to(torch.int64)
+        if self._grid is not None and int(offsets.abs().max()) <= self.pad:
+            if bool(((b >= self._core_lo) & (b <= self._core_hi)).all()):
+                flat = self._flat(b).to(self._flat_dtype)
+                delta = (offsets.to(torch.int64) * self._strides[1:]).sum(dim=-1).tolist()
+                for j in range(k):
+                    torch.index_select(self._grid, 0, flat + delta[j], out=out[j])
+                return out
+        zero = torch.zeros(1, dtype=torch.int64, device=base.device)
+        for j in range(k):  # one [M, 4] query per offset keeps memory at O(M)
+            out[j] = self.lookup(b + torch.cat([zero, offsets[j].to(torch.int64)])).to(torch.int32)
+        return out

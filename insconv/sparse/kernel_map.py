@@ -8,7 +8,9 @@ appears at most once, so per-offset scatters never collide (deterministic on eve
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -25,6 +27,9 @@ class KernelMap:
     n_in, n_out: number of input / output rows.
     identity: index of an offset whose pairs are exactly ``(i, i)`` for all rows, or None
     (lets the conv skip gather/scatter for the centre tap of a submanifold conv).
+
+    The map is immutable; derived data (its transpose, the conv execution plan) is cached on
+    it, so build a map once and reuse it for every layer that shares it.
     """
 
     in_idx: Tensor
@@ -33,6 +38,7 @@ class KernelMap:
     n_in: int
     n_out: int
     identity: int | None = None
+    _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def kernel_volume(self) -> int:
@@ -41,6 +47,10 @@ class KernelMap:
     @property
     def num_pairs(self) -> int:
         return int(self.in_idx.numel())
+
+    @property
+    def device(self) -> torch.device:
+        return self.in_idx.device
 
     def offset_slices(self) -> list[tuple[int, int, int]]:
         """``(k, start, end)`` for every offset with at least one pair."""
@@ -51,9 +61,89 @@ class KernelMap:
             start += c
         return out
 
+    def offset_of_pairs(self) -> Tensor:
+        """int64 ``[P]``: the kernel offset of every pair."""
+        counts = torch.tensor(self.counts, dtype=torch.int64, device=self.device)
+        return torch.repeat_interleave(torch.arange(len(self.counts), device=self.device), counts)
+
     def transpose(self) -> KernelMap:
-        """The map with inputs and outputs swapped (used by backward and transposed convs)."""
-        return KernelMap(self.out_idx, self.in_idx, self.counts, self.n_out, self.n_in, self.identity)
+        """The map with inputs and outputs swapped (used by backward and transposed convs).
+
+        Cached: repeated calls return the same object, and ``m.transpose().transpose() is m``
+        while ``m`` is alive, so execution plans are built once per direction.
+        """
+        t = self._cache.get("transpose")
+        if t is not None:
+            return t
+        origin = self._cache.get("transpose_of")
+        if origin is not None and origin() is not None:
+            return origin()
+        t = KernelMap(self.out_idx, self.in_idx, self.counts, self.n_out, self.n_in, self.identity)
+        t._cache["transpose_of"] = weakref.ref(self)  # no strong cycle: tensors free promptly
+        self._cache["transpose"] = t
+        return t
+
+    def restrict(self, out_rows: Tensor | None = None, in_mask: Tensor | None = None) -> KernelMap:
+        """The sub-map with outputs ``out_rows`` only and inputs where ``in_mask`` is true.
+
+        out_rows: unique int ``[M]`` rows of this map's outputs; output ``j`` of the result is
+          output ``out_rows[j]`` of this map (default: all outputs, same numbering).
+        in_mask: bool ``[n_in]``; inputs keep their numbering.
+        Works for every kind of map (submanifold, downsample, transposed).
+        """
+        in_mask = _check_in_mask(in_mask, self.n_in, self.device)
+        out_rows = _check_out_rows(out_rows, self.n_out, self.device, unique=True)
+        keep = torch.ones(self.num_pairs, dtype=torch.bool, device=self.device)
+        out_idx = self.out_idx
+        n_out = self.n_out
+        if in_mask is not None:
+            keep &= in_mask[self.in_idx]
+        if out_rows is not None:
+            n_out = out_rows.numel()
+            new_pos = torch.full((self.n_out,), -1, dtype=torch.int64, device=self.device)
+            new_pos[out_rows] = torch.arange(n_out, dtype=torch.int64, device=self.device)
+            out_idx = new_pos[out_idx]
+            keep &= out_idx >= 0
+        sel = keep.nonzero().squeeze(1)
+        k = self.offset_of_pairs()[sel]
+        in_new, out_new = self.in_idx[sel], out_idx[sel]
+        if out_rows is not None:  # restore "sorted by offset, then output row"
+            order = torch.argsort(k * max(n_out, 1) + out_new)
+            k, in_new, out_new = k[order], in_new[order], out_new[order]
+        counts = tuple(torch.bincount(k, minlength=self.kernel_volume).tolist())
+        identity = self.identity if (out_rows is None and in_mask is None) else None
+        return KernelMap(in_new, out_new, counts, self.n_in, n_out, identity)
+
+
+def _check_out_rows(out_rows: Tensor | None, n: int, device, unique: bool = False) -> Tensor | None:
+    if out_rows is None:
+        return None
+    if not isinstance(out_rows, Tensor) or out_rows.dim() != 1:
+        raise ValueError("out_rows must be a 1-D integer tensor of row indices")
+    if out_rows.dtype.is_floating_point or out_rows.dtype.is_complex or out_rows.dtype == torch.bool:
+        raise ValueError(f"out_rows must have an integer dtype, got {out_rows.dtype}")
+    if out_rows.device != device:
+        raise ValueError(f"out_rows is on {out_rows.device} but the coordinates are on {device}")
+    out_rows = out_rows.to(torch.int64)
+    if out_rows.numel():
+        if int(out_rows.min()) < 0 or int(out_rows.max()) >= n:
+            raise ValueError(f"out_rows values must lie in [0, {n})")
+        if unique and out_rows.numel() > 1:
+            s = torch.sort(out_rows).values
+            if bool((s[1:] == s[:-1]).any()):
+                raise ValueError("out_rows must not contain duplicates")
+    return out_rows
+
+
+def _check_in_mask(in_mask: Tensor | None, n: int, device) -> Tensor | None:
+    if in_mask is None:
+        return None
+    if not isinstance(in_mask, Tensor) or in_mask.dtype != torch.bool or in_mask.shape != (n,):
+        got = f"{in_mask.dtype} {list(in_mask.shape)}" if isinstance(in_mask, Tensor) else type(in_mask).__name__
+        raise ValueError(f"in_mask must be a bool tensor of shape [{n}], got {got}")
+    if in_mask.device != device:
+        raise ValueError(f"in_mask is on {in_mask.device} but the coordinates are on {device}")
+    return in_mask
 
 
 def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True, device=None) -> Tensor:
@@ -62,6 +152,8 @@ def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True, de
     ``[-(k//2), k//2] * dilation`` (odd ``k``); uncentred span ``[0, k)`` (strided convs)."""
     if kernel_size < 1:
         raise ValueError(f"kernel_size must be >= 1, got {kernel_size}")
+    if dilation < 1:
+        raise ValueError(f"dilation must be >= 1, got {dilation}")
     if centred and kernel_size % 2 == 0:
         raise ValueError(f"a submanifold kernel must have odd size, got {kernel_size}")
     base = range(-(kernel_size // 2), kernel_size // 2 + 1) if centred else range(kernel_size)
@@ -69,16 +161,25 @@ def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True, de
     return offs * dilation
 
 
-def _pairs_from_table(table: Tensor, n_in: int, in_mask: Tensor | None) -> tuple[Tensor, Tensor, tuple[int, ...]]:
-    """Neighbour table ``[M, K]`` (row of input or -1) -> CSR pairs grouped by offset."""
-    if in_mask is not None:
-        valid = table >= 0
-        table = torch.where(valid & in_mask[table.clamp(min=0)], table, torch.full_like(table, -1))
-    tt = table.t()
-    k_idx, out_idx = (tt >= 0).nonzero(as_tuple=True)
-    in_idx = tt[k_idx, out_idx]
-    counts = torch.bincount(k_idx, minlength=table.shape[1]).tolist()
-    return in_idx, out_idx, tuple(counts)
+def _pairs_from_table(table: Tensor) -> tuple[Tensor, Tensor, tuple[int, ...], Tensor | None]:
+    """Neighbour table ``[K, M]`` (input row or -1) -> CSR pairs sorted by offset, then output.
+
+    Also returns each output's pattern (bit ``k`` set when it has a pair at offset ``k``) as
+    int64 ``[M]`` when ``K <= 62``, else None.
+    """
+    kv, m = table.shape
+    ins, outs, counts = [], [], []
+    pattern = torch.zeros(m, dtype=torch.int64, device=table.device) if kv <= 62 else None
+    for k in range(kv):  # per offset: O(M) temporaries, outputs already sorted
+        valid = table[k] >= 0
+        o = valid.nonzero().squeeze(1)
+        outs.append(o)
+        ins.append(table[k].index_select(0, o))
+        counts.append(o.numel())
+        if pattern is not None:
+            pattern |= valid.to(torch.int64) << k
+    in_idx = torch.cat(ins).to(torch.int64)
+    return in_idx, torch.cat(outs), tuple(counts), pattern
 
 
 def submanifold_map(
@@ -96,19 +197,30 @@ def submanifold_map(
     in_mask: optional bool ``[N]``: only inputs with ``in_mask`` true contribute.
     """
     n = coords.shape[0]
+    if index.n != n:
+        raise ValueError(f"index holds {index.n} coordinates but coords has {n} rows")
     offs = kernel_offsets(kernel_size, dilation, centred=True, device=coords.device)
+    out_rows = _check_out_rows(out_rows, n, coords.device)
+    in_mask = _check_in_mask(in_mask, n, coords.device)
     centre = offs.shape[0] // 2
     base = coords if out_rows is None else coords[out_rows]
     m = base.shape[0]
     if m == 0 or n == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=coords.device)
         return KernelMap(empty, empty, (0,) * offs.shape[0], n, m)
-    query = base.to(torch.int64).unsqueeze(1).repeat(1, offs.shape[0], 1)
-    query[:, :, 1:] += offs.unsqueeze(0)
-    table = index.lookup(query)
-    in_idx, out_idx, counts = _pairs_from_table(table, n, in_mask)
-    identity = centre if (out_rows is None and in_mask is None) else None
-    return KernelMap(in_idx, out_idx, counts, n, m, identity)
+    table = index.neighbours(base, offs)  # int32 [K, M]
+    if in_mask is not None:
+        table = torch.where(in_mask[table.clamp(min=0)], table, torch.full_like(table, -1))
+    in_idx, out_idx, counts, pattern = _pairs_from_table(table)
+    full = out_rows is None and in_mask is None
+    kmap = KernelMap(in_idx, out_idx, counts, n, m, centre if full else None)
+    # Hand the table to the conv's plan builder (it pops them), saving a rebuild from pairs.
+    kmap._cache["table"] = table
+    if pattern is not None:
+        kmap._cache["pattern"] = pattern
+    if full:  # pairs of offset k are the swapped pairs of offset K-1-k
+        kmap._cache["symmetric"] = True
+    return kmap
 
 
 def downsample(coords: Tensor) -> tuple[Tensor, KernelMap]:
@@ -117,7 +229,8 @@ def downsample(coords: Tensor) -> tuple[Tensor, KernelMap]:
     Returns the sorted unique parent cells ``[M, 4]`` (``floor(x / 2)``) and the map from the
     ``N`` fine rows to the ``M`` parents; offset ``k = 4*ox + 2*oy + oz`` with
     ``o = x - 2 * parent`` in ``{0, 1}^3``, matching ``conv3d(kernel_size=2, stride=2)``.
-    The transposed map restores exactly the fine sites (``conv_transpose3d``).
+    The transposed map restores exactly the fine sites (``conv_transpose3d``). Restrict either
+    to subsets with :meth:`KernelMap.restrict`.
     """
     n = coords.shape[0]
     if n == 0:

@@ -66,7 +66,7 @@ class SparseUpConv3d(_SparseConvBase):
         if fine.stride * 2 != x.stride:
             raise ValueError(f"up conv from stride {x.stride} needs a fine tensor of stride {x.stride // 2}, got {fine.stride}")
         parents, kmap = fine.down()
-        if parents.shape[0] != len(x):
+        if parents.shape[0] != len(x) or not (x.coords is parents or torch.equal(x.coords, parents)):
             raise ValueError("the coarse tensor does not match the downsampling of `fine`")
         feats = sparse_conv(x.feats, self.weight, kmap.transpose(), self.bias)
         return fine.replace(feats)

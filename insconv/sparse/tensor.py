@@ -55,17 +55,17 @@ class SparseTensor:
     ) -> None:
         self.input_order: Tensor | None = None
         if not _checked:
-            coords = check_coords(coords)
             if not isinstance(feats, Tensor):
                 raise ValueError(f"feats must be a torch.Tensor, got {type(feats).__name__}")
+            if isinstance(coords, Tensor) and feats.device != coords.device:
+                raise ValueError(f"coords are on {coords.device} but feats on {feats.device}")
+            coords = check_coords(coords)
             if feats.dim() != 2:
                 raise ValueError(f"feats must have shape [N, C], got {list(feats.shape)}")
             if feats.shape[0] != coords.shape[0]:
                 raise ValueError(
                     f"feats has {feats.shape[0]} rows but coords has {coords.shape[0]}: lengths must match"
                 )
-            if feats.device != coords.device:
-                raise ValueError(f"coords are on {coords.device} but feats on {feats.device}")
             if coords.shape[0] > 1:
                 keys = pack_keys(coords)
                 if bool((keys[1:] <= keys[:-1]).any()):

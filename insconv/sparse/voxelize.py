@@ -18,10 +18,23 @@ def voxelize(
     becomes the batch column. Returns the SparseTensor (sorted sites) and ``inverse`` int64
     ``[N]``: the voxel row of each point (so ``devoxelize(t.feats, inverse)`` maps back).
     """
+    if not isinstance(points, Tensor) or not points.dtype.is_floating_point:
+        raise ValueError("points must be a floating-point torch.Tensor [N, 3]")
     if points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape [N, 3], got {list(points.shape)}")
+    if not isinstance(feats, Tensor) or feats.dim() != 2:
+        got = list(feats.shape) if isinstance(feats, Tensor) else type(feats).__name__
+        raise ValueError(f"feats must be a torch.Tensor [N, C], got {got}")
     if feats.shape[0] != points.shape[0]:
         raise ValueError(f"feats has {feats.shape[0]} rows but points has {points.shape[0]}")
+    if feats.device != points.device:
+        raise ValueError(f"points are on {points.device} but feats on {feats.device}")
+    if not feats.dtype.is_floating_point:
+        raise ValueError(f"feats are averaged per voxel and must be floating point, got {feats.dtype}")
+    if batch is not None and (
+        not isinstance(batch, Tensor) or batch.shape != (points.shape[0],) or batch.dtype.is_floating_point
+    ):
+        raise ValueError(f"batch must be an integer tensor of shape [{points.shape[0]}]")
     if voxel_size <= 0:
         raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
     if not torch.isfinite(points).all():
@@ -36,7 +49,10 @@ def voxelize(
         0, inverse, torch.ones(n, dtype=feats.dtype, device=feats.device)
     )
     pooled = torch.zeros(m, feats.shape[1], dtype=feats.dtype, device=feats.device)
-    pooled.index_add_(0, inverse, feats)
+    if pooled.device.type == "cpu":
+        pooled.index_add_(0, inverse, feats)  # serial on CPU: a fixed summation order
+    else:  # CUDA index_add_ sums duplicates with atomics; the accumulate-put path sorts first
+        pooled.index_put_((inverse,), feats, accumulate=True)
     pooled /= counts.clamp(min=1)[:, None]
     return SparseTensor(unpack_keys(keys), pooled, _checked=True), inverse
 
