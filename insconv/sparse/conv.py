@@ -11,12 +11,17 @@ the output. There is no scatter-add and every product is a real pair. Rows of ra
 (groups below :data:`MIN_GROUP_ROWS`) take the classic per-offset gather-GEMM-scatter path.
 A final row permutation restores the map's output order.
 
+The backward pass uses the plan of the transposed map (for a full submanifold map that is
+the same plan with mirrored offsets, free): one im2col gather of ``grad_out`` per chunk feeds
+both ``dx`` (the transposed conv) and ``dW``.
+
 Determinism: the plan, the chunking and the summation order depend only on the map and the
-shapes, never on the thread count. Reductions inside BLAS are the one place where a library
-may split work by thread (MKL splits long reductions across threads), so every GEMM here
-reduces over at most :data:`CPU_MAX_REDUCTION` terms per call and longer reductions are
-accumulated call by call in a fixed order. Per-offset scatters never see a repeated row
-(one row per offset), so no result depends on the order of atomic adds on CUDA.
+shapes, never on the thread count. BLAS libraries are the one place where work is split by
+thread in ways that change rounding (MKL re-blocks long reductions by thread count; oneDNN's
+bf16 kernels differ on row tails), so every GEMM keeps to shapes measured to be thread-count
+invariant (:data:`CPU_MAX_REDUCTION`, :data:`CPU_HALF_MAX_REDUCTION`) and longer reductions
+run as a fixed sequence of calls. Per-offset scatters never see a repeated row (one row per
+offset), so no result depends on the order of atomic adds on CUDA.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from insconv.sparse.kernel_map import KernelMap
+from insconv.sparse.kernel_map import KernelMap, _pattern_dtype
 
 MIN_GROUP_ROWS = 32
 """Patterns with fewer output rows go through the per-offset path."""
@@ -35,10 +40,10 @@ MIN_PLAN_PAIRS = 4096
 """Maps with fewer pairs skip pattern grouping (the plan would cost more than it saves)."""
 MAX_PATTERN_OFFSETS = 62
 """Pattern grouping needs one bit per offset in an int64 (k <= 3 kernels; k = 5 is per-offset)."""
-CPU_CHUNK_BYTES = 1 << 19
-"""Bytes of one gathered chunk on CPU: the chunk and its GEMM output stay in L2."""
+CPU_CHUNK_BYTES = 1 << 21
+"""Bytes of one gathered chunk on CPU (about one core's L2; measured best of 128 KiB - 2 MiB)."""
 CUDA_CHUNK_BYTES = 1 << 28
-CPU_MAX_REDUCTION = 512
+CPU_MAX_REDUCTION = 768
 """Longest reduction per fp32 / fp64 BLAS call on CPU, for GEMMs of >= 16 rows and >= 2 columns.
 
 MKL chooses its reduction blocking by thread count once a reduction exceeds several hundred
@@ -123,24 +128,25 @@ def _build_plan(kmap: KernelMap) -> _Plan:
         table[k_of_pair * n_out + kmap.out_idx] = kmap.in_idx.to(torch.int32)
         table = table.view(kv, n_out)
     if pattern is None:
-        pattern = torch.zeros(n_out, dtype=torch.int64, device=dev)
+        pattern = torch.zeros(n_out, dtype=_pattern_dtype(kv), device=dev)
         for k in range(kv):
-            pattern |= (table[k] >= 0).to(torch.int64) << k
+            pattern.add_(table[k] >= 0, alpha=1 << k)
     sorted_pattern, order = torch.sort(pattern, stable=True)
     patterns, sizes = torch.unique_consecutive(sorted_pattern, return_counts=True)
     dense = (sizes >= MIN_GROUP_ROWS) & (patterns != 0)
     row_dense = torch.repeat_interleave(dense, sizes)
     rows = torch.cat([order[row_dense], order[~row_dense]])
     dense_rows = int(row_dense.sum())
-    td = table.index_select(1, rows[:dense_rows])  # [K, dense_rows], rows in plan order
+    flat_table = table.reshape(-1)
     groups: list[_Group] = []
     parts = []
     row_start = gidx_start = 0
     for pat, size in zip(patterns[dense].tolist(), sizes[dense].tolist()):
         offs = [k for k in range(kv) if (pat >> k) & 1]
         offsets = torch.tensor(offs, dtype=torch.int64, device=dev)
-        block = td[:, row_start : row_start + size].index_select(0, offsets)  # [s, rows]
-        parts.append(block.t().reshape(-1))  # row-major im2col order
+        # row-major im2col index: entry (r, j) is table[offs[j], rows[row_start + r]]
+        cells = rows[row_start : row_start + size, None] + offsets[None, :] * n_out
+        parts.append(flat_table.index_select(0, cells.view(-1)))
         groups.append(_Group(offsets, len(offs), row_start, size, gidx_start))
         row_start += size
         gidx_start += size * len(offs)
@@ -221,7 +227,7 @@ def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
 
 def _chunk_rows(width: int, dtype: torch.dtype, device: torch.device) -> int:
     budget = CPU_CHUNK_BYTES if device.type == "cpu" else CUDA_CHUNK_BYTES
-    rows = max(16, budget // (max(width, 1) * torch.empty(0, dtype=dtype).element_size()))
+    rows = max(16, budget // (max(width, 1) * dtype.itemsize))
     if device.type == "cpu" and _is_half(dtype):
         rows = max(CPU_HALF_ROW_MULTIPLE, rows - rows % CPU_HALF_ROW_MULTIPLE)
     return rows
@@ -237,7 +243,7 @@ def _plan_order_buffer(n: int, c: int, dtype: torch.dtype, device: torch.device)
     caching allocator already.
     """
     size = n * c
-    nbytes = size * torch.empty(0, dtype=dtype).element_size()
+    nbytes = size * dtype.itemsize
     if device.type != "cpu" or nbytes > WORKSPACE_MAX_BYTES:
         return torch.empty(n, c, dtype=dtype, device=device)
     store = getattr(_workspace, "buffers", None)
@@ -309,48 +315,99 @@ def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
     return out
 
 
-def _weight_grad(feats: Tensor, grad_out: Tensor, plan: _Plan) -> Tensor:
-    """``dW[k] = sum over pairs (i, o) of k of feats[i]^T grad_out[o]``: ``[K, C_in, C_out]``.
+def _backward(
+    feats: Tensor, grad_out: Tensor, weight: Tensor, plan_t: _Plan, need_dx: bool, need_dw: bool
+) -> tuple[Tensor | None, Tensor | None]:
+    """Gradients of ``out = conv(feats, weight)`` from the plan of the *transposed* map.
 
-    Accumulates in float32 for bf16 / fp16 inputs (the caller casts the result).
+    One gather of ``grad_out`` in im2col form per chunk feeds both products:
+    ``dx = im2col(grad_out) @ stack(W^T)`` (the transposed conv) and, since a row ``u`` of
+    that plan is an input row of the forward map, ``dW[k] += feats[u]^T im2col_k(grad_out)``.
+    dW accumulates in float32 for bf16 / fp16 (the caller casts it).
     """
-    cin, cout = feats.shape[1], grad_out.shape[1]
+    cin, cout = weight.shape[1], weight.shape[2]
     dev, dt = feats.device, feats.dtype
     acc_dt = _acc_dtype(dt)
-    gw = torch.zeros(plan.kernel_volume, cin, cout, dtype=acc_dt, device=dev)
-    if cin == 0 or cout == 0:
-        return gw
-    gbuf = obuf = None
-    for g in plan.groups:
-        width = g.s * cin
-        stack = torch.zeros(width, cout, dtype=acc_dt, device=dev)
-        step = min(_chunk_rows(width, dt, dev), g.rows)
-        if gbuf is None or gbuf.numel() < step * width:
-            gbuf = torch.empty(step * width, dtype=dt, device=dev)
-        if obuf is None or obuf.numel() < step * cout:
-            obuf = torch.empty(step * cout, dtype=dt, device=dev)
+    half_cpu = _is_half(dt) and dev.type == "cpu"
+    kv = plan_t.kernel_volume
+    wt = weight.transpose(1, 2)  # [K, C_out, C_in]: the weights of the transposed conv
+    gw = torch.zeros(kv, cin, cout, dtype=acc_dt, device=dev) if need_dw else None
+    gw_t = torch.zeros(kv, cout, cin, dtype=acc_dt, device=dev) if need_dw else None  # groups
+    dx = None
+    if cin == 0 or cout == 0 or plan_t.n_in == 0 or plan_t.n_out == 0:
+        if need_dx:
+            dx = torch.zeros(plan_t.n_out, cin, dtype=dt, device=dev)
+        return dx, gw
+    outp = None
+    if need_dx and plan_t.rows is not None:
+        outp = _plan_order_buffer(plan_t.n_out, cin, dt, dev)
+    gbuf = xbuf = None
+    for g in plan_t.groups:
+        width = g.s * cout
+        wg = wt.index_select(0, g.offsets).reshape(width, cin) if need_dx else None
+        stack = torch.zeros(width, cin, dtype=acc_dt, device=dev) if need_dw else None
+        step = _chunk_rows(width, dt, dev)
+        span = min(step, g.rows)
+        if half_cpu:
+            span += -span % CPU_HALF_ROW_MULTIPLE
+        if gbuf is None or gbuf.numel() < span * width:
+            gbuf = torch.zeros(span * width, dtype=dt, device=dev)
+        if need_dw and (xbuf is None or xbuf.numel() < span * cin):
+            xbuf = torch.empty(span * cin, dtype=dt, device=dev)
         for a in range(0, g.rows, step):
             r = min(step, g.rows - a)
             lo = g.gidx_start + a * g.s
-            gathered = gbuf[: r * width].view(r * g.s, cin)
-            torch.index_select(feats, 0, plan.gidx[lo : lo + r * g.s], out=gathered)
-            rows = obuf[: r * cout].view(r, cout)
-            torch.index_select(grad_out, 0, plan.rows[g.row_start + a : g.row_start + a + r], out=rows)
-            a_t = gathered.view(r, width).t()
-            if _is_half(dt):  # long reductions: fp32 products, fp32 accumulation
-                a_t, rows = a_t.float(), rows.float()
-            _mm(a_t, rows, stack, accumulate=True)
-        gw.index_add_(0, g.offsets, stack.view(g.s, cin, cout))
-    for k, s, e in plan.left_slices:
-        a_rows = feats.index_select(0, plan.left_in[s:e]).to(acc_dt)
-        b_rows = grad_out.index_select(0, plan.left_out_rows[s:e]).to(acc_dt)
-        if cin >= 16 or cin >= cout:  # the long reduction wants the larger side as GEMM rows
-            _mm(a_rows.t(), b_rows, gw[k], accumulate=True)
+            rows = slice(g.row_start + a, g.row_start + a + r)
+            torch.index_select(grad_out, 0, plan_t.gidx[lo : lo + r * g.s], out=gbuf[: r * width].view(r * g.s, cout))
+            cols = gbuf[: r * width].view(r, width)
+            if need_dx:
+                if half_cpu and r % CPU_HALF_ROW_MULTIPLE:
+                    rp = r + (-r % CPU_HALF_ROW_MULTIPLE)
+                    res = torch.empty(rp, cin, dtype=dt, device=dev)
+                    _mm(gbuf[: rp * width].view(rp, width), wg, res)
+                    outp[rows] = res[:r]
+                else:
+                    _mm(cols, wg, outp[rows])
+            if need_dw:
+                xr = xbuf[: r * cin].view(r, cin)
+                torch.index_select(feats, 0, plan_t.rows[rows], out=xr)
+                ct, xa = (cols.t().float(), xr.float()) if _is_half(dt) else (cols.t(), xr)
+                _mm(ct, xa, stack, accumulate=True)  # [width, C_in] += im2col^T @ feats rows
+        if need_dw:
+            gw_t.index_add_(0, g.offsets, stack.view(g.s, cout, cin))
+    acc = None
+    if need_dx and plan_t.dense_rows < plan_t.n_out:
+        n_left = plan_t.n_out - plan_t.dense_rows
+        if plan_t.rows is None and acc_dt == dt:
+            acc = torch.zeros(plan_t.n_out, cin, dtype=dt, device=dev)
         else:
-            tmp = torch.zeros(cout, cin, dtype=acc_dt, device=dev)
-            _mm(b_rows.t(), a_rows, tmp, accumulate=True)
-            gw[k] += tmp.t()
-    return gw
+            acc = torch.zeros(n_left, cin, dtype=acc_dt, device=dev)
+    for k, s, e in plan_t.left_slices:
+        g_rows = grad_out.index_select(0, plan_t.left_in[s:e])
+        if need_dx:
+            part = torch.empty(e - s, cin, dtype=acc_dt, device=dev)
+            _mm(g_rows, wt[k].contiguous(), part)
+            acc.index_add_(0, plan_t.left_out[s:e], part)
+        if need_dw:
+            x_rows = feats.index_select(0, plan_t.left_out_rows[s:e]).to(acc_dt)
+            g32 = g_rows.to(acc_dt)
+            if cin >= 16 or cin >= cout:  # the long reduction wants the larger side as GEMM rows
+                _mm(x_rows.t(), g32, gw[k], accumulate=True)
+            else:
+                tmp = torch.zeros(cout, cin, dtype=acc_dt, device=dev)
+                _mm(g32.t(), x_rows, tmp, accumulate=True)
+                gw[k] += tmp.t()
+    if need_dw:
+        gw += gw_t.transpose(1, 2)
+    if need_dx:
+        if plan_t.rows is None:
+            dx = acc.to(dt)
+        else:
+            if acc is not None:
+                outp[plan_t.dense_rows :] = acc
+            dx = torch.empty(plan_t.n_out, cin, dtype=dt, device=dev)
+            torch.index_select(outp, 0, plan_t.inv, out=dx)
+    return dx, gw
 
 
 def _check(feats: Tensor, weight: Tensor, kmap: KernelMap) -> None:
@@ -386,7 +443,10 @@ def weight_gradient(feats: Tensor, grad_out: Tensor, kmap: KernelMap, kernel_vol
     """``dW[k] = feats[in_k]^T @ grad_out[out_k]``: ``[K, C_in, C_out]`` (dtype of ``feats``)."""
     if kernel_volume != kmap.kernel_volume:
         raise ValueError(f"kernel_volume {kernel_volume} does not match the map ({kmap.kernel_volume})")
-    gw = _weight_grad(feats.contiguous(), grad_out.to(feats.dtype).contiguous(), conv_plan(kmap))
+    feats = feats.contiguous()
+    grad_out = grad_out.to(feats.dtype).contiguous()
+    w = feats.new_empty(kernel_volume, feats.shape[1], grad_out.shape[1])  # shape only
+    _, gw = _backward(feats, grad_out, w, conv_plan(kmap.transpose()), False, True)
     return gw.to(feats.dtype)
 
 
@@ -402,13 +462,11 @@ class _SparseConvFn(torch.autograd.Function):
         feats, weight = ctx.saved_tensors
         kmap: KernelMap = ctx.kmap
         grad_out = grad_out.to(feats.dtype).contiguous()
-        grad_feats = grad_weight = None
-        if ctx.needs_input_grad[0]:
-            t = kmap.transpose()
-            grad_feats = _run(grad_out, weight.transpose(1, 2), conv_plan(t))
-        if ctx.needs_input_grad[1]:
-            grad_weight = _weight_grad(feats, grad_out, conv_plan(kmap)).to(weight.dtype)
-        return grad_feats, grad_weight, None
+        need_dx, need_dw = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        if not (need_dx or need_dw):
+            return None, None, None
+        dx, gw = _backward(feats, grad_out, weight, conv_plan(kmap.transpose()), need_dx, need_dw)
+        return dx, (gw.to(weight.dtype) if gw is not None else None), None
 
 
 def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap, bias: Tensor | None = None) -> Tensor:

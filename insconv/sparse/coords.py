@@ -133,26 +133,38 @@ class CoordIndex:
         hit = (self._keys[pos] == keys) & packable
         return torch.where(hit, self._order[pos], torch.full_like(pos, -1))
 
-    def neighbours(self, base: Tensor, offsets: Tensor) -> Tensor:
+    def neighbours(self, base: Tensor, offsets: Tensor, out: Tensor | None = None) -> Tensor:
         """Neighbour table ``[K, M]`` int32: row of ``base[m] + (0, *offsets[k])`` or -1.
 
-        ``base`` int ``[M, 4]``; ``offsets`` int ``[K, 3]`` spatial offsets. When the dense grid
-        is in use, ``base`` lies inside the indexed bounding box and every offset stays within
-        the padding, each offset is one flat-index gather (no per-query bounds checks).
+        ``base`` int ``[M, 4]``; ``offsets`` int ``[K, 3]`` spatial offsets; ``out`` an optional
+        contiguous int32 ``[K, M]`` to fill. When the dense grid is in use, ``base`` lies inside
+        the indexed bounding box and every offset stays within the padding, each offset is one
+        flat-index gather (no per-query bounds checks).
         """
         k, m = offsets.shape[0], base.shape[0]
-        out = torch.full((k, m), -1, dtype=torch.int32, device=base.device)
+        if out is None:
+            out = torch.empty((k, m), dtype=torch.int32, device=base.device)
         if self.n == 0 or m == 0 or k == 0:
-            return out
-        b = base.to(torch.int64)
+            return out.fill_(-1)
         if self._grid is not None and int(offsets.abs().max()) <= self.pad:
-            if bool(((b >= self._core_lo) & (b <= self._core_hi)).all()):
-                flat = self._flat(b).to(self._flat_dtype)
+            b = base.to(torch.int32)
+            lo, hi = b.min(dim=0).values.to(torch.int64), b.max(dim=0).values.to(torch.int64)
+            if bool((lo >= self._core_lo).all()) and bool((hi <= self._core_hi).all()):
+                flat = self._flat_columns(b)
                 delta = (offsets.to(torch.int64) * self._strides[1:]).sum(dim=-1).tolist()
                 for j in range(k):
                     torch.index_select(self._grid, 0, flat + delta[j], out=out[j])
                 return out
+        b = base.to(torch.int64)
         zero = torch.zeros(1, dtype=torch.int64, device=base.device)
         for j in range(k):  # one [M, 4] query per offset keeps memory at O(M)
-            out[j] = self.lookup(b + torch.cat([zero, offsets[j].to(torch.int64)])).to(torch.int32)
+            out[j] = self.lookup(b + torch.cat([zero, offsets[j].to(torch.int64)]))
         return out
+
+    def _flat_columns(self, b: Tensor) -> Tensor:
+        """Flat cell numbers of in-box rows ``[M, 4]``, one column at a time (no [M, 4] temps)."""
+        lo, st = self._lo.tolist(), self._strides.tolist()
+        flat = (b[:, 0].to(self._flat_dtype) - lo[0]) * st[0]
+        for d in range(1, 4):
+            flat += (b[:, d].to(self._flat_dtype) - lo[d]) * st[d]
+        return flat

@@ -161,25 +161,53 @@ def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True, de
     return offs * dilation
 
 
-def _pairs_from_table(table: Tensor) -> tuple[Tensor, Tensor, tuple[int, ...], Tensor | None]:
-    """Neighbour table ``[K, M]`` (input row or -1) -> CSR pairs sorted by offset, then output.
+def _pattern_dtype(kv: int) -> torch.dtype | None:
+    """Integer dtype holding one bit per offset (None: too many offsets to group by pattern)."""
+    return torch.int32 if kv <= 31 else torch.int64 if kv <= 62 else None
 
-    Also returns each output's pattern (bit ``k`` set when it has a pair at offset ``k``) as
-    int64 ``[M]`` when ``K <= 62``, else None.
+
+def _pairs_from_table(
+    table: Tensor, symmetric: bool = False
+) -> tuple[Tensor, Tensor, tuple[int, ...], Tensor | None]:
+    """Neighbour table ``[K, M]`` int32 (input row or -1) -> CSR pairs sorted by offset, output.
+
+    Also returns each output's pattern (bit ``k`` set when it has a pair at offset ``k``), or
+    None when ``K > 62``. ``symmetric``: the table of a full submanifold map on key-sorted
+    coordinates, where rows ``K-1-k`` are not filled in yet. Pairs of offset ``K-1-k`` are the
+    swapped pairs of offset ``k`` (and already sorted by output, since ``o -> o + d`` is
+    monotone in the key order), so only half of the offsets are searched; the mirrored rows of
+    ``table`` are filled in place.
     """
     kv, m = table.shape
-    ins, outs, counts = [], [], []
-    pattern = torch.zeros(m, dtype=torch.int64, device=table.device) if kv <= 62 else None
-    for k in range(kv):  # per offset: O(M) temporaries, outputs already sorted
+    dev = table.device
+    pdt = _pattern_dtype(kv)
+    pattern = torch.zeros(m, dtype=pdt, device=dev) if pdt is not None else None
+    ins: list[Tensor | None] = [None] * kv
+    outs: list[Tensor | None] = [None] * kv
+    half = kv // 2 if symmetric else kv
+    for k in range(half):  # per offset: O(M) temporaries, outputs come out sorted
         valid = table[k] >= 0
         o = valid.nonzero().squeeze(1)
-        outs.append(o)
-        ins.append(table[k].index_select(0, o))
-        counts.append(o.numel())
+        outs[k], ins[k] = o, table[k].index_select(0, o).to(torch.int64)
         if pattern is not None:
-            pattern |= valid.to(torch.int64) << k
-    in_idx = torch.cat(ins).to(torch.int64)
-    return in_idx, torch.cat(outs), tuple(counts), pattern
+            pattern.add_(valid, alpha=1 << k)
+    if symmetric:
+        centre = kv // 2
+        ins[centre] = outs[centre] = torch.arange(m, device=dev)
+        table[centre] = torch.arange(m, dtype=torch.int32, device=dev)
+        if pattern is not None:
+            pattern += 1 << centre
+        for k in range(half):
+            mk, i, o = kv - 1 - k, ins[k], outs[k]
+            if i.numel() > 1 and not bool((i[1:] > i[:-1]).all()):  # coords not key-sorted
+                order = torch.argsort(i)
+                i, o = i[order], o[order]
+            ins[mk], outs[mk] = o, i
+            table[mk].index_copy_(0, i, o.to(torch.int32))
+            if pattern is not None:
+                pattern.add_(table[mk] >= 0, alpha=1 << mk)
+    counts = tuple(int(t.numel()) for t in outs)
+    return torch.cat(ins), torch.cat(outs), counts, pattern
 
 
 def submanifold_map(
@@ -208,11 +236,15 @@ def submanifold_map(
     if m == 0 or n == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=coords.device)
         return KernelMap(empty, empty, (0,) * offs.shape[0], n, m)
-    table = index.neighbours(base, offs)  # int32 [K, M]
+    full = out_rows is None and in_mask is None
+    if full:  # search only offsets before the centre; the rest are their mirror images
+        table = torch.full((offs.shape[0], m), -1, dtype=torch.int32, device=coords.device)
+        index.neighbours(base, offs[:centre], out=table[:centre])
+    else:
+        table = index.neighbours(base, offs)  # int32 [K, M]
     if in_mask is not None:
         table = torch.where(in_mask[table.clamp(min=0)], table, torch.full_like(table, -1))
-    in_idx, out_idx, counts, pattern = _pairs_from_table(table)
-    full = out_rows is None and in_mask is None
+    in_idx, out_idx, counts, pattern = _pairs_from_table(table, symmetric=full)
     kmap = KernelMap(in_idx, out_idx, counts, n, m, centre if full else None)
     # Hand the table to the conv's plan builder (it pops them), saving a rebuild from pairs.
     kmap._cache["table"] = table

@@ -160,14 +160,16 @@ def test_empty_tensor_through_every_conv(device):
     assert y.feats.shape == (0, 5) and y.coords.shape == (0, 4)
     for k in (1, 5):
         assert SubMConv3d(3, 2, kernel_size=k).to(device)(empty).feats.shape == (0, 2)
-    down = SparseDownConv3d(3, 4).to(device)
-    c = down(empty)
+    down = SparseDownConv3d(5, 4).to(device)
+    c = down(y)
     assert c.feats.shape == (0, 4) and c.coords.shape == (0, 4) and c.stride == 2
-    u = SparseUpConv3d(4, 6).to(device)(c, empty)
-    assert u.feats.shape == (0, 6)
+    up = SparseUpConv3d(4, 6).to(device)
+    u = up(c, y)
+    assert u.feats.shape == (0, 6) and u.stride == 1
     u.feats.sum().backward()
-    assert subm.weight.grad is None or torch.all(subm.weight.grad == 0)
-    assert empty.feats.grad is None or empty.feats.grad.shape == (0, 3)
+    for m in (subm, down, up):
+        assert torch.equal(m.weight.grad, torch.zeros_like(m.weight))
+    assert empty.feats.grad.shape == (0, 3)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -1,0 +1,183 @@
+"""Online pipeline benchmark: ``ins_np`` + uncertainty selection vs a full forward per frame.
+
+One synthetic furnished room (``generate_room(seed)``) scanned along a handheld trajectory
+(``generate_trajectory``) and rendered with ``RoomRenderer``; for each voxel size (default
+5 cm and 2 cm) one run of the online pipeline (``ins_np+unc``, m32, refresh every 100
+frames). In the same run, every ``--full-every`` frames, the ``full`` baseline's work on the
+current scene is timed too: a full network forward of every voxel and a full clustering of
+all of them. Per-frame means (ms), FPS and the speed-ups network-only and joint semantic +
+instance (network + clustering + fusion + semantic) are printed as markdown, with the
+issue's targets (network >= 10x, joint >= 15x faster than full).
+
+    .venv/bin/python bench/online.py                               # random m32 weights
+    .venv/bin/python bench/online.py --artifact artifacts/m32      # a trained, exported model
+    .venv/bin/python bench/online.py --methods ins_np ins_np+unc   # also without uncertainty
+    .venv/bin/python bench/online.py --quick                       # smoke run
+
+Random weights give arbitrary uncertainties (about half of all voxels look uncertain), so the
+``+unc`` input is larger than with a trained model; pass ``--artifact`` for real numbers. With
+an artifact the final-scene mIoU / AP50 of ``ins_np+unc`` and of the full forward are printed
+as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from insconv.data.reconstruct import MeshLabeler, ReconstructionConfig
+from insconv.data.render import RoomRenderer
+from insconv.data.rooms import generate_room
+from insconv.data.scene import InMemorySequence
+from insconv.data.trajectory import generate_trajectory
+from insconv.models import InsConvNet
+from insconv.online.clustering import InstanceClusterer
+from insconv.online.pipeline import OnlinePipeline, PipelineConfig, ScenePrediction
+from insconv.online.runner import evaluate_prediction, parse_method
+from insconv.online.sources import (
+    IncrementalNetwork,
+    PlainNetwork,
+    incremental_from_model,
+    load_artifact,
+)
+
+
+def build(args, voxel: float, label: str) -> OnlinePipeline:
+    method, unc = parse_method(label)
+    if args.artifact:
+        net, plain = load_artifact(args.artifact, method)
+    else:
+        torch.manual_seed(0)
+        model = InsConvNet(in_channels=3, m=32, levels=7, reps=2)
+        plain = PlainNetwork(model)
+        net = incremental_from_model(model, method)
+    cfg = PipelineConfig(method=method, uncertainty=unc, refresh_every=args.refresh_every,
+                         drift_around_refresh=False)
+    min_size = max(3, int(round(50 * (0.05 / voxel) ** 2)))
+    return OnlinePipeline(cfg, IncrementalNetwork(net, reference=plain),
+                          ReconstructionConfig(voxel_size=voxel),
+                          clusterer=InstanceClusterer(min_size=min_size))
+
+
+def full_prediction(pipe: OnlinePipeline, out, order, clusters) -> ScenePrediction:
+    """The ``full`` baseline's prediction of the current scene (no temporal fusion)."""
+    n = len(pipe.scene)
+    sem = np.zeros(n, np.int64)
+    inst = np.zeros(n, np.int64)
+    rows = order.numpy()
+    sem[rows] = out.logits.argmax(1).numpy()
+    inst[rows] = clusters.instance_ids.numpy()
+    k = clusters.num_instances
+    return ScenePrediction(
+        grid=pipe.scene.grid.copy(), semantic=sem, instance=inst,
+        instance_ids=np.arange(1, k + 1), instance_labels=clusters.labels.numpy(),
+        instance_scores=clusters.scores.double().numpy(),
+        gt_semantic=pipe.scene.gt_semantic.copy(), gt_instance=pipe.scene.gt_instance.copy(),
+    )  # fmt: skip
+
+
+def run(args, voxel: float, seq: InMemorySequence, labeler, label: str, time_full: bool) -> dict:
+    """One pass of ``label`` over ``seq``; with ``time_full`` the full baseline is timed too."""
+    pipe = build(args, voxel, label)
+    pipe.labeler = labeler
+    pipe.reset()
+    ins_net, ins_joint, pts, full_net, full_joint = [], [], [], [], []
+    for i in range(len(seq)):
+        fr = seq.frame(i)
+        rec = pipe.process(fr.depth, fr.color, seq.intrinsic, seq.pose(i), i)
+        t = rec.timings
+        net = t.get("network", 0.0) + t.get("refresh", 0.0)
+        ins_net.append(net)
+        ins_joint.append(net + sum(t.get(s, 0.0) for s in ("selection", "clustering", "fusion", "semantic")))
+        pts.append(rec.num_input)
+        last = i == len(seq) - 1
+        if time_full and ((i + 1) % args.full_every == 0 or last) or last and args.artifact:
+            coords, feats = pipe.scene.coords(), pipe.scene.features()
+            t0 = time.perf_counter()
+            out, order = pipe.reference.forward(coords, feats)
+            t1 = time.perf_counter()
+            probs = torch.softmax(out.logits, 1)
+            clusters = pipe.clusterer(out.coords, probs, out.embedding)
+            t2 = time.perf_counter()
+            if time_full:
+                full_net.append(t1 - t0)
+                full_joint.append(t2 - t0)
+    res = {
+        "label": label, "voxel": voxel, "frames": len(seq), "voxels": len(pipe.scene),
+        "points": float(np.mean(pts)), "ins_net": 1e3 * float(np.mean(ins_net)),
+        "ins_joint": 1e3 * float(np.mean(ins_joint)),
+    }  # fmt: skip
+    if time_full:
+        res.update(full_net=1e3 * float(np.mean(full_net)), full_joint=1e3 * float(np.mean(full_joint)),
+                   full_samples=len(full_net))
+    if args.artifact:
+        res["ins_metrics"] = evaluate_prediction(pipe.predictions(), args.min_region_size)
+        res["full_metrics"] = evaluate_prediction(full_prediction(pipe, out, order, clusters), args.min_region_size)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--voxels", type=float, nargs="+", default=[0.05, 0.02])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--full-every", type=int, default=10, help="time the full baseline every k frames")
+    ap.add_argument("--refresh-every", type=int, default=100)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--room-seed", type=int, default=0)
+    ap.add_argument("--room-type", default="living_room")
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--artifact", default=None, help="exported model (insconv.incremental.load)")
+    ap.add_argument("--min-region-size", type=int, default=10)
+    ap.add_argument("--methods", nargs="+", default=["ins_np+unc"], help="incremental methods to time")
+    ap.add_argument("--quick", action="store_true", help="30 frames at 5 cm")
+    args = ap.parse_args()
+    if args.quick:
+        args.voxels, args.frames, args.full_every = [0.05], 30, 10
+    torch.set_num_threads(args.threads)
+
+    room = generate_room(args.room_seed, args.room_type)
+    traj = generate_trajectory(room, args.frames, args.room_seed, args.width, args.height)
+    renderer = RoomRenderer(room, traj.intrinsic, traj.width, traj.height)
+    frames = [renderer.render(p, index=i) for i, p in enumerate(traj.poses)]
+    seq = InMemorySequence(traj.intrinsic, traj.poses, frames, traj.width, traj.height, name=room.name)
+    labeler = MeshLabeler(room.vertices, room.faces, room.face_semantic, room.face_instance, tolerance=0.1)
+
+    print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
+          f"{args.width}x{args.height}, m32 ({'artifact ' + args.artifact if args.artifact else 'random weights'}), "
+          f"refresh every {args.refresh_every}, full timed every {args.full_every} frames")
+    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
+          f"load average {os.getloadavg()[0]:.1f}\n")
+    rows = []
+    for v in args.voxels:
+        first = None
+        for j, label in enumerate(args.methods):
+            r = run(args, v, seq, labeler, label, time_full=j == 0)
+            first = first or r
+            r.update({k: first[k] for k in ("full_net", "full_joint", "full_samples")})
+            rows.append(r)
+    print("| voxel | method | frames | final voxels | pts / frame | network ms | full network ms | speed-up "
+          "| joint ms | full joint ms | speed-up | FPS joint | FPS joint full |")
+    print("|" + " --- |" * 13)
+    for r in rows:
+        print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | {r['frames']} | {r['voxels']} | {r['points']:.0f} | "
+              f"{r['ins_net']:.1f} | {r['full_net']:.1f} | {r['full_net'] / r['ins_net']:.1f}x | {r['ins_joint']:.1f} | "
+              f"{r['full_joint']:.1f} | {r['full_joint'] / r['ins_joint']:.1f}x | {1e3 / r['ins_joint']:.1f} | "
+              f"{1e3 / r['full_joint']:.2f} |")
+    print("\nTargets (ins_np+unc): network >= 10x, joint >= 15x faster than full (paper: 6.5x and 11x).")
+    for r in rows:
+        ok_n, ok_j = r["full_net"] / r["ins_net"] >= 10, r["full_joint"] / r["ins_joint"] >= 15
+        print(f"- {100 * r['voxel']:.0f} cm {r['label']}: network {'met' if ok_n else 'NOT met'}, "
+              f"joint {'met' if ok_j else 'NOT met'}")
+        if "ins_metrics" in r:
+            a, b = r["ins_metrics"], r["full_metrics"]
+            print(f"  final scene mIoU {a['miou']:.1f} vs full {b['miou']:.1f}; AP50 {a['ap50']:.1f} vs full {b['ap50']:.1f}")
+
+
+if __name__ == "__main__":
+    main()

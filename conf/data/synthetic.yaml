@@ -1,0 +1,43 @@
+# The embedded synthetic rooms (24 train / 6 val, 5 cm), built on first use.
+_target_: insconv.data.datamodule.InsConvDataModule
+_convert_: all
+dataset: synthetic
+root: ${paths.data_dir}/synthetic
+cache_dir: null           # default: <root>/cache
+raw_root: null
+split_dir: null           # scannetv2_<split>.txt files (default: root)
+train_split: train
+val_split: val
+val_fraction: 0.2         # hash split when there are no split files
+voxel_size: 0.05
+features: [color]         # color (3) | normal (3) | tsdf (1): model.in_channels follows
+num_partial: 2            # K partial scenes per group
+completeness:             # level distribution of the partial scenes (nearest cached level)
+  distribution: uniform   # uniform | beta | choice
+  low: 0.1
+  high: 0.9
+augment:
+  enabled: true
+  rotate_z: 180.0
+  flip_x: 0.5
+  flip_y: 0.0
+  scale: [0.9, 1.1]
+  elastic: []             # e.g. [[0.2, 0.04], [0.8, 0.16]]  (granularity m, magnitude m)
+  jitter_offset: true
+  brightness: 0.05
+  contrast: 0.1
+  color_gain: 0.03
+max_voxels: 10000         # crop training groups to about this many complete voxels (null: whole
+                          # rooms); on CPU more, smaller steps learn faster per second
+partial_source: auto      # auto | cache | sweep
+val_levels: null          # default: K evenly spaced levels
+val_max_voxels: null
+batch_size: 1             # groups per batch
+val_batch_size: 1
+num_workers: 1
+pin_memory: false
+persistent_workers: true
+seed: ${seed}
+max_scenes: null
+synthetic: null           # SyntheticConfig fields of the set to build (null: 24 train / 6 val, 5 cm)
+build_workers: 2          # processes building the synthetic set on first use

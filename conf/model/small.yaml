@@ -1,0 +1,17 @@
+# CPU-sized network (main job, tests): m=16, 5 levels, 1 block per level side.
+defaults:
+  - optimizer: adamw
+  - scheduler: cosine
+  - _self_
+
+_target_: insconv.lit.module.InsConvLitModule
+_recursive_: false
+_convert_: all
+in_channels: null         # null: from data.features
+m: 16
+levels: 5
+reps: 1
+num_classes: 20
+embed_dim: 8
+optimizer:
+  lr: 0.005

@@ -1,0 +1,70 @@
+# Online pipeline settings (insconv.online.pipeline). Paper values: theta 0.4, alpha 0.65,
+# a full refresh every 100 frames.
+# methods: full | frustum | blocks | ins | ins_np | exact, incremental ones with '+unc' for
+# uncertainty-guided input selection. Several methods run one after another on the same data.
+methods: [ins_np+unc]
+
+pipeline:
+  theta: 0.4                   # uncertainty threshold of the input selection
+  surround_pixel_margin: 0.25  # frustum enlargement (image fraction) for adding uncertain voxels
+  surround_depth_margin: 0.5   # ... and in depth (m)
+  refresh_every: 100           # full forward every N frames (0 = never)
+  use_refresh_outputs: false   # paper: refresh outputs only reset the caches
+  block_size: 16               # 'blocks' baseline block edge (voxels)
+  force_majority: true         # majority label within each instance
+  drift_every: 0               # error vs a full forward every k frames (0: only around refreshes)
+  drift_around_refresh: true
+
+features: [color]              # network input features, as in training (color, tsdf)
+
+reconstruction:
+  _target_: insconv.data.reconstruct.ReconstructionConfig
+  voxel_size: 0.05
+  block_resolution: 8
+  trunc_voxels: 4.0
+  depth_min: 0.1
+  depth_max: 4.0
+  surface_band: 1.0
+  min_weight: 1.0
+  color_threshold: 4.0         # colour change (0..255) below which a voxel is not 'changed'
+  tsdf_threshold: 0.1          # normalised TSDF change below which a voxel is not 'changed'
+
+clustering:
+  _target_: insconv.online.clustering.InstanceClusterer
+  embed_threshold: 0.5
+  min_size: 20
+  connectivity: 26
+
+instance_fusion:
+  _target_: insconv.online.instance_fusion.InstanceFusion
+  alpha: 0.65
+  overlap_norm: current
+  merge_ratio: 0.5
+  release_unassigned: true
+  min_instance_size: 1
+
+semantic_fusion:
+  _target_: insconv.online.semantic_fusion.SemanticFusion
+  mode: average
+  max_weight: null
+
+eval:
+  every: 10                    # per-frame metrics every k frames (0 = final scene only)
+  min_region_size: 10          # smallest evaluated instance (voxels)
+
+outputs:
+  progress: true
+  save_every: 0                # per-frame prediction files every k frames (0 = never)
+  ply: true                    # coloured PLY of the final scene (semantic and instance)
+  submission: false            # ScanNet benchmark files (needs the scene meshes)
+
+ablation:                      # mode=ablation: paper Tables 4-7 on the synthetic val set
+  split: val
+  scenes: null
+  max_frames: null
+  frame_step: 1
+  results: docs/RESULTS.md
+  no_consistency:              # Table 6: the model trained without the consistency loss
+    artifact: null
+    checkpoint: null
+    model: null

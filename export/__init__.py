@@ -1,0 +1,1 @@
+"""Export entry point package: ``python -m export ckpt=...`` (see ``export/export.py``)."""

@@ -1,0 +1,255 @@
+"""LightningDataModule of training groups for the synthetic set, ScanNet or SceneNN.
+
+All three are read from the preprocessed scene cache (:mod:`insconv.data.cache`): one folder
+per scene with the mesh-vertex arrays and the reconstructed partial scenes per completeness
+level. ``prepare_data`` builds what is missing -- the embedded synthetic set
+(``insconv.data.synthetic.ensure_default_dataset``) or the cache of a raw ScanNet / SceneNN
+root -- on one process. Splits are per scene: ``scannetv2_<split>.txt`` files when present,
+else a deterministic hash split of the cached scene names (``val_fraction``).
+
+The only module of ``insconv.data`` that imports Lightning.
+"""
+
+from __future__ import annotations
+
+import warnings
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+
+from lightning.pytorch import LightningDataModule
+from torch.utils.data import DataLoader
+
+from insconv.data.collate import collate_groups
+from insconv.data.dataset import GroupDataset, GroupSampler
+from insconv.data.groups import CachedSource, CompletenessSampler, GroupBuilder
+from insconv.data.transforms import AugmentConfig
+
+DATASETS = ("synthetic", "scannet", "scenenn")
+
+
+def read_split(path: Path) -> list[str]:
+    """Scene names of a split file (one per line, blank lines and '#' comments skipped)."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read split file ({e})") from None
+    return [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+def hash_split(names: Sequence[str], val_fraction: float) -> tuple[list[str], list[str]]:
+    """Deterministic per-scene split: a scene is in val when crc32(name) falls below the
+    fraction (independent of the other names, so adding scenes never moves one)."""
+    if not 0 <= val_fraction < 1:
+        raise ValueError(f"val_fraction: must lie in [0, 1), got {val_fraction}")
+    val = [n for n in names if zlib.crc32(n.encode()) / 2**32 < val_fraction]
+    if not val and names and val_fraction > 0:
+        val = [min(names, key=lambda n: zlib.crc32(n.encode()))]
+    train = [n for n in names if n not in set(val)]
+    return train, val
+
+
+def _tuples(d: dict) -> dict:
+    """Lists (from YAML) -> tuples, as the frozen data-set configs store them."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+class InsConvDataModule(LightningDataModule):
+    """Groups (complete + K partial scenes) for training and validation.
+
+    Args:
+        dataset: synthetic | scannet | scenenn.
+        root: data set root; the synthetic set is built here when absent.
+        cache_dir: scene cache (default ``<root>/cache`` when it exists, else ``root``).
+        raw_root: ScanNet / SceneNN layout to preprocess into ``cache_dir`` when it is empty.
+        split_dir: folder of ``scannetv2_<split>.txt`` (default ``raw_root`` or ``root``).
+        train_split, val_split: split names; val_fraction: hash split when no split file.
+        voxel_size, features, num_partial, completeness, augment, max_voxels, partial_source:
+            see :class:`insconv.data.groups.GroupBuilder` (dicts for the nested configs;
+            ``augment: null`` or ``enabled: false`` turns augmentation off).
+        val_levels: completeness levels of the validation partial scenes (default evenly
+            spaced); val_max_voxels: crop validation groups (default: full scenes).
+        batch_size / val_batch_size: groups per batch. num_workers, pin_memory,
+            persistent_workers: DataLoader settings. seed: data randomness.
+        max_scenes: use at most this many scenes per split (quick runs).
+        synthetic: ``SyntheticConfig`` fields of the synthetic set to build (None: the
+            embedded default, 24 train / 6 val rooms at 5 cm); build_workers: its processes.
+    """
+
+    def __init__(
+        self,
+        dataset: str = "synthetic",
+        root: str = "data/synthetic",
+        cache_dir: str | None = None,
+        raw_root: str | None = None,
+        split_dir: str | None = None,
+        train_split: str = "train",
+        val_split: str = "val",
+        val_fraction: float = 0.2,
+        voxel_size: float = 0.05,
+        features: Sequence[str] = ("color",),
+        num_partial: int = 2,
+        completeness: dict | None = None,
+        augment: dict | None = None,
+        max_voxels: int | None = None,
+        partial_source: str = "auto",
+        val_levels: Sequence[float] | None = None,
+        val_max_voxels: int | None = None,
+        batch_size: int = 1,
+        val_batch_size: int = 1,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        persistent_workers: bool = False,
+        seed: int = 0,
+        max_scenes: int | None = None,
+        synthetic: dict | None = None,
+        build_workers: int = 2,
+    ) -> None:
+        super().__init__()
+        if dataset not in DATASETS:
+            raise ValueError(f"dataset: must be one of {DATASETS}, got {dataset!r}")
+        if batch_size < 1 or val_batch_size < 1:
+            raise ValueError("batch_size / val_batch_size: must be >= 1")
+        self.dataset = dataset
+        self.root = Path(root)
+        self._cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.raw_root = None if raw_root is None else Path(raw_root)
+        self.split_dir = Path(split_dir) if split_dir else (self.raw_root or self.root)
+        self.train_split, self.val_split, self.val_fraction = train_split, val_split, float(val_fraction)
+        self.builder = GroupBuilder(
+            voxel_size=float(voxel_size),
+            features=tuple(features),
+            num_partial=int(num_partial),
+            completeness=CompletenessSampler.from_dict(completeness),
+            augment=AugmentConfig.from_dict(augment) if augment is not None else None,
+            max_voxels=max_voxels,
+            partial_source=partial_source,
+        )
+        self.val_builder = GroupBuilder(
+            voxel_size=float(voxel_size), features=tuple(features), num_partial=int(num_partial),
+            augment=None, max_voxels=val_max_voxels, partial_source=partial_source,
+        )  # fmt: skip
+        self.val_levels = None if val_levels is None else [float(v) for v in val_levels]
+        self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size)
+        self.num_workers = int(num_workers)
+        self.pin_memory = bool(pin_memory)
+        self.persistent_workers = bool(persistent_workers) and self.num_workers > 0
+        self.seed = int(seed)
+        self.max_scenes = max_scenes
+        self.synthetic = None if synthetic is None else _tuples(dict(synthetic))
+        self.build_workers = int(build_workers)
+        self.train_set: GroupDataset | None = None
+        self.val_set: GroupDataset | None = None
+
+    # ------------------------------------------------------------------ paths and splits
+    @property
+    def in_channels(self) -> int:
+        return self.builder.in_channels
+
+    @property
+    def cache_dir(self) -> Path:
+        if self._cache_dir is not None:
+            return self._cache_dir
+        return self.root / "cache" if (self.root / "cache").is_dir() else self.root
+
+    def _cached_names(self) -> list[str]:
+        from insconv.data.cache import SceneCache
+
+        return SceneCache(self.cache_dir).names()
+
+    def prepare_data(self) -> None:
+        """Build the synthetic set / the cache of a raw root when missing (one process)."""
+        if self.dataset == "synthetic":
+            from insconv.data.synthetic import (
+                DEFAULT_CONFIG,
+                SyntheticConfig,
+                ensure_default_dataset,
+            )
+
+            cfg = DEFAULT_CONFIG if self.synthetic is None else SyntheticConfig(**self.synthetic)
+            ensure_default_dataset(self.root, cfg, workers=self.build_workers)
+            return
+        if self._cached_names():
+            return
+        if self.raw_root is None:
+            raise ValueError(
+                f"{self.cache_dir}: no cached {self.dataset} scenes; set data.raw_root to the raw "
+                f"{self.dataset} folder to preprocess it, or point data.cache_dir at a cache"
+            )
+        from insconv.data.cache import CacheParams
+
+        params = CacheParams(voxel_size=self.builder.voxel_size)
+        if self.dataset == "scannet":
+            from insconv.data.cache import preprocess_scannet
+
+            report = preprocess_scannet(self.raw_root, self.cache_dir, params)
+        else:
+            from insconv.data import scenenn
+
+            report = scenenn.preprocess_scenenn(self.raw_root, self.cache_dir, params)
+        if not report.ok:
+            warnings.warn(report.summary(), stacklevel=2)
+
+    def split_names(self) -> tuple[list[str], list[str]]:
+        """(train, val) scene names present in the cache."""
+        cached = self._cached_names()
+        if not cached:
+            raise ValueError(f"{self.cache_dir}: no cached scenes (run prepare_data / the data CLI first)")
+        files = [self.split_dir / f"scannetv2_{s}.txt" for s in (self.train_split, self.val_split)]
+        if all(f.is_file() for f in files):
+            have = set(cached)
+            out = []
+            for f in files:
+                names = read_split(f)
+                missing = [n for n in names if n not in have]
+                if missing:
+                    warnings.warn(f"{f}: {len(missing)} scenes not in the cache {self.cache_dir}, skipped "
+                                  f"(e.g. {missing[:3]})", stacklevel=2)  # fmt: skip
+                out.append([n for n in names if n in have])
+            train, val = out
+        else:
+            train, val = hash_split(cached, self.val_fraction)
+        if set(train) & set(val):
+            raise ValueError(f"splits {self.train_split!r} and {self.val_split!r} share scenes")
+        if self.max_scenes is not None:
+            train, val = train[: self.max_scenes], val[: self.max_scenes]
+        if not train:
+            raise ValueError(f"{self.cache_dir}: split {self.train_split!r} has no cached scene")
+        return train, val
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        train, val = self.split_names()
+        root = self.cache_dir
+        self.train_set = GroupDataset([CachedSource(root, n) for n in train], self.builder, train=True, seed=self.seed)
+        self.val_set = GroupDataset([CachedSource(root, n) for n in val], self.val_builder, train=False,
+                                    seed=self.seed, levels=self.val_levels)  # fmt: skip
+
+    # ------------------------------------------------------------------ loaders
+    def _world(self) -> tuple[int, int]:
+        t = getattr(self, "trainer", None)
+        if t is None:
+            return 1, 0
+        return int(t.world_size), int(t.global_rank)
+
+    def _loader(self, ds: GroupDataset, batch_size: int, shuffle: bool, pad: bool) -> DataLoader:
+        world, rank = self._world()
+        sampler = GroupSampler(len(ds), shuffle=shuffle, seed=self.seed, num_replicas=world, rank=rank, pad=pad)
+        return DataLoader(
+            ds, batch_size=batch_size, sampler=sampler, collate_fn=collate_groups,
+            num_workers=self.num_workers, pin_memory=self.pin_memory,
+            persistent_workers=self.persistent_workers,
+        )  # fmt: skip
+
+    def train_dataloader(self) -> DataLoader:
+        if self.train_set is None:
+            self.setup("fit")
+        return self._loader(self.train_set, self.batch_size, shuffle=True, pad=True)
+
+    def val_dataloader(self) -> DataLoader:
+        if self.val_set is None:
+            self.setup("validate")
+        if len(self.val_set) == 0:
+            return []
+        return self._loader(self.val_set, self.val_batch_size, shuffle=False, pad=False)

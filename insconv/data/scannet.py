@@ -1,0 +1,1068 @@
+"""ScanNet v2 on-disk layout: writer (for synthetic rooms) and reader (ours and real ScanNet).
+
+Layout under a data set root::
+
+    scans/<scene>/<scene>_vh_clean_2.ply                  mesh, vertex x,y,z,red,green,blue,alpha
+    scans/<scene>/<scene>_vh_clean_2.labels.ply           same + vertex `label` (NYU40 id)
+    scans/<scene>/<scene>_vh_clean_2.0.010000.segs.json   {"segIndices": [V]}
+    scans/<scene>/<scene>.aggregation.json                {"segGroups": [{objectId, label, segments}]}
+    scans/<scene>/<scene>.txt                             "key = value" scan metadata
+    scans/<scene>/{color/<i>.jpg, depth/<i>.png, pose/<i>.txt, intrinsic/*.txt}  SensReader export
+    scans/<scene>/{label-filt,instance-filt}/<i>.png      per-frame 2D labels (optional)
+    scannetv2_train.txt, scannetv2_val.txt                split files (also Tasks/Benchmark/)
+    scannetv2-labels.combined.tsv                         raw category -> nyu40id (real ScanNet)
+
+Semantic labels: with the tsv, a vertex's NYU40 id comes from its aggregation group's raw
+category; without it, from the `label` property of the labels PLY. NYU40 -> ScanNet-20 via
+`insconv.data.labels`. Instance id = objectId + 1 for vertices of thing classes, else 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from insconv.data.labels import (
+    IGNORE_INDEX,
+    SCANNET20_CLASSES,
+    SCANNET20_COLORS,
+    THING_CLASSES,
+    nyu40_to_scannet20,
+    scannet20_to_nyu40,
+)
+from insconv.data.scene import (
+    Frame,
+    FrameSequence,
+    Scene,
+    check_frame,
+    check_intrinsic,
+    check_pose,
+)
+
+# --------------------------------------------------------------------------------------------
+# PLY
+# --------------------------------------------------------------------------------------------
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}  # fmt: skip
+_NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
+
+
+@dataclass
+class PlyData:
+    """Parsed PLY: `elements[name][prop]` -> array [N] (scalars) or [N,K] (uniform lists; else
+    an object array of 1-D arrays); `format` ('ascii' | 'binary_little_endian' | ...)."""
+
+    elements: dict[str, dict[str, np.ndarray]]
+    format: str
+    comments: list[str]
+
+
+def _parse_header(path: Path, data: bytes) -> tuple[str, list, list[str], int]:
+    if not data.startswith(b"ply"):
+        raise ValueError(f"{path}: not a PLY file (missing 'ply' magic)")
+    end = data.find(b"end_header")
+    if end < 0:
+        raise ValueError(f"{path}: corrupt PLY header (no 'end_header')")
+    body = end + len(b"end_header")
+    if data[body : body + 2] == b"\r\n":
+        body += 2
+    elif data[body : body + 1] in (b"\n", b"\r"):
+        body += 1
+    fmt, elements, comments = None, [], []
+    for raw in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
+        tok = raw.split()
+        if not tok:
+            continue
+        if tok[0] == "format":
+            if len(tok) < 2 or tok[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise ValueError(f"{path}: PLY header field 'format' invalid: {raw.strip()!r}")
+            fmt = tok[1]
+        elif tok[0] in ("comment", "obj_info"):
+            comments.append(raw.strip()[len(tok[0]) + 1 :])
+        elif tok[0] == "element":
+            if len(tok) != 3 or not tok[2].isdigit():
+                raise ValueError(f"{path}: PLY header field 'element' invalid: {raw.strip()!r}")
+            elements.append((tok[1], int(tok[2]), []))
+        elif tok[0] == "property":
+            if not elements:
+                raise ValueError(f"{path}: PLY header 'property' before any 'element'")
+            if len(tok) == 5 and tok[1] == "list":
+                if tok[2] not in _PLY_TYPES or tok[3] not in _PLY_TYPES:
+                    raise ValueError(f"{path}: PLY header: unknown list type for property '{tok[4]}'")
+                elements[-1][2].append(("list", tok[4], _PLY_TYPES[tok[2]], _PLY_TYPES[tok[3]]))
+            elif len(tok) == 3:
+                if tok[1] not in _PLY_TYPES:
+                    raise ValueError(f"{path}: PLY header: unknown type {tok[1]!r} for property '{tok[2]}'")
+                elements[-1][2].append(("scalar", tok[2], _PLY_TYPES[tok[1]]))
+            else:
+                raise ValueError(f"{path}: PLY header field 'property' invalid: {raw.strip()!r}")
+        else:
+            raise ValueError(f"{path}: PLY header: unknown keyword {tok[0]!r}")
+    if fmt is None:
+        raise ValueError(f"{path}: PLY header has no 'format' line")
+    return fmt, elements, comments, body
+
+
+def read_ply(path: str | Path) -> PlyData:
+    """Read an ASCII or binary (little / big endian) PLY file with numpy."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: missing file")
+    data = path.read_bytes()
+    fmt, elements, comments, off = _parse_header(path, data)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    if fmt == "ascii":
+        lines = data[off:].decode("ascii", errors="replace").split("\n")
+        li = 0
+        for name, count, props in elements:
+            rows = [ln.split() for ln in lines[li : li + count]]
+            li += count
+            if len(rows) < count or any(not r for r in rows):
+                raise ValueError(f"{path}: element '{name}' truncated (expected {count} rows)")
+            out[name] = _parse_ascii_rows(path, name, props, rows)
+        return PlyData(out, fmt, comments)
+    endian = "<" if fmt == "binary_little_endian" else ">"
+    for name, count, props in elements:
+        out[name], off = _parse_binary(path, data, off, name, count, props, endian)
+    return PlyData(out, fmt, comments)
+
+
+def _parse_ascii_rows(path: Path, name: str, props: list, rows: list[list[str]]) -> dict[str, np.ndarray]:
+    res: dict[str, list] = {p[1]: [] for p in props}
+    try:
+        for r in rows:
+            i = 0
+            for p in props:
+                if p[0] == "scalar":
+                    res[p[1]].append(r[i])
+                    i += 1
+                else:
+                    k = int(r[i])
+                    res[p[1]].append(r[i + 1 : i + 1 + k])
+                    i += 1 + k
+    except (IndexError, ValueError) as e:
+        raise ValueError(f"{path}: element '{name}' has a malformed row ({e})") from None
+    out = {}
+    for p in props:
+        try:
+            if p[0] == "scalar":
+                out[p[1]] = np.asarray(res[p[1]], dtype=np.float64).astype(p[2])
+            else:
+                out[p[1]] = _lists_to_array([np.asarray(v, dtype=np.float64).astype(p[3]) for v in res[p[1]]])
+        except ValueError:
+            raise ValueError(f"{path}: element '{name}' property '{p[1]}' is not numeric") from None
+    return out
+
+
+def _lists_to_array(lists: list[np.ndarray]) -> np.ndarray:
+    if lists and all(len(v) == len(lists[0]) for v in lists):
+        return np.stack(lists)
+    arr = np.empty(len(lists), dtype=object)
+    arr[:] = lists
+    return arr
+
+
+def _parse_binary(
+    path: Path, data: bytes, off: int, name: str, count: int, props: list, e: str
+) -> tuple[dict[str, np.ndarray], int]:
+    if not any(p[0] == "list" for p in props):
+        dt = np.dtype([(p[1], e + p[2]) for p in props])
+        need = dt.itemsize * count
+        if off + need > len(data):
+            raise ValueError(f"{path}: element '{name}' truncated (need {need} bytes, {len(data) - off} left)")
+        arr = np.frombuffer(data, dt, count, off)
+        return {p[1]: arr[p[1]].astype(p[2]) for p in props}, off + need
+    # fast path: every list in this element has the length of its first row
+    fields, pos, guess = [], off, {}
+    for p in props:
+        if p[0] == "scalar":
+            fields.append((p[1], e + p[2]))
+            pos += np.dtype(p[2]).itemsize
+        else:
+            if count == 0 or pos + np.dtype(p[2]).itemsize > len(data):
+                break
+            k = int(np.frombuffer(data, e + p[2], 1, pos)[0])
+            guess[p[1]] = k
+            fields += [(p[1] + "#n", e + p[2]), (p[1], e + p[3], (k,))]
+            pos += np.dtype(p[2]).itemsize + k * np.dtype(p[3]).itemsize
+    else:
+        dt = np.dtype(fields)
+        need = dt.itemsize * count
+        if off + need <= len(data):
+            arr = np.frombuffer(data, dt, count, off)
+            if all((arr[n + "#n"] == k).all() for n, k in guess.items()):
+                res = {}
+                for p in props:
+                    res[p[1]] = arr[p[1]].astype(p[2] if p[0] == "scalar" else p[3])
+                return res, off + need
+    # general path (mixed polygon sizes): row by row
+    res = {p[1]: [] for p in props}
+    for _ in range(count):
+        for p in props:
+            if p[0] == "scalar":
+                size = np.dtype(p[2]).itemsize
+                if off + size > len(data):
+                    raise ValueError(f"{path}: element '{name}' truncated at property '{p[1]}'")
+                res[p[1]].append(np.frombuffer(data, e + p[2], 1, off)[0])
+                off += size
+            else:
+                cs, isz = np.dtype(p[2]).itemsize, np.dtype(p[3]).itemsize
+                if off + cs > len(data):
+                    raise ValueError(f"{path}: element '{name}' truncated at property '{p[1]}'")
+                k = int(np.frombuffer(data, e + p[2], 1, off)[0])
+                off += cs
+                if k < 0 or off + k * isz > len(data):
+                    raise ValueError(f"{path}: element '{name}' truncated at property '{p[1]}'")
+                res[p[1]].append(np.frombuffer(data, e + p[3], k, off).astype(p[3]))
+                off += k * isz
+    out = {}
+    for p in props:
+        out[p[1]] = np.asarray(res[p[1]], dtype=p[2]) if p[0] == "scalar" else _lists_to_array(res[p[1]])
+    return out, off
+
+
+def write_ply(
+    path: str | Path,
+    vertex: dict[str, np.ndarray],
+    faces: np.ndarray | None = None,
+    binary: bool = True,
+    comments: Iterable[str] = (),
+) -> None:
+    """Write a PLY: `vertex` maps property name -> [V] array (order kept; dtype gives the PLY type),
+    `faces` int [F,3] as `list uchar int vertex_indices`. Binary little endian unless binary=False."""
+    path = Path(path)
+    n = None
+    cols = []
+    for k, v in vertex.items():
+        v = np.asarray(v)
+        if v.ndim != 1 or (n is not None and len(v) != n):
+            raise ValueError(f"write_ply {path}: vertex property '{k}' must be [V] like the others")
+        n = len(v)
+        code = v.dtype.str[1:]
+        if code not in _NP_TO_PLY:
+            raise ValueError(f"write_ply {path}: vertex property '{k}' has unsupported dtype {v.dtype}")
+        cols.append((k, v, code))
+    head = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0"]
+    head += [f"comment {c}" for c in comments]
+    head.append(f"element vertex {n or 0}")
+    head += [f"property {_NP_TO_PLY[code]} {k}" for k, _, code in cols]
+    if faces is not None:
+        faces = np.asarray(faces)
+        head += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    head.append("end_header")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(("\n".join(head) + "\n").encode("ascii"))
+        if binary:
+            vt = np.empty(n or 0, dtype=[(k, "<" + code) for k, _, code in cols])
+            for k, v, _ in cols:
+                vt[k] = v
+            f.write(vt.tobytes())
+            if faces is not None:
+                ft = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+                ft["n"] = 3
+                ft["i"] = faces
+                f.write(ft.tobytes())
+        else:
+            for i in range(n or 0):
+                f.write((" ".join(str(v[i]) for _, v, _ in cols) + "\n").encode())
+            if faces is not None:
+                for a, b, c in faces:
+                    f.write(f"3 {a} {b} {c}\n".encode())
+
+
+def ply_mesh(path: Path, ply: PlyData) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(vertices float32 [V,3], faces int64 [F,3], colours uint8 [V,3] or None) from a PLY."""
+    v = ply.elements.get("vertex")
+    if v is None:
+        raise ValueError(f"{path}: PLY has no element 'vertex'")
+    for k in ("x", "y", "z"):
+        if k not in v:
+            raise ValueError(f"{path}: element 'vertex' has no property '{k}'")
+    xyz = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float32)
+    if not np.isfinite(xyz).all():
+        raise ValueError(f"{path}: element 'vertex' properties 'x','y','z' contain non-finite values")
+    colors = None
+    if all(k in v for k in ("red", "green", "blue")):
+        colors = np.stack([v["red"], v["green"], v["blue"]], axis=1)
+        if colors.dtype != np.uint8:
+            colors = np.clip(colors, 0, 255).astype(np.uint8)
+    f = ply.elements.get("face", {})
+    idx = f.get("vertex_indices", f.get("vertex_index"))
+    if idx is None:
+        faces = np.zeros((0, 3), np.int64)
+    elif idx.dtype == object:
+        tri = []  # fan-triangulate polygons
+        for poly in idx:
+            tri += [(poly[0], poly[j], poly[j + 1]) for j in range(1, len(poly) - 1)]
+        faces = np.asarray(tri, np.int64).reshape(-1, 3)
+    elif idx.shape[1] == 3:
+        faces = idx.astype(np.int64)
+    else:
+        k = idx.shape[1]
+        faces = np.concatenate([idx[:, [0, j, j + 1]] for j in range(1, k - 1)]).astype(np.int64)
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(xyz)):
+        raise ValueError(f"{path}: element 'face' property 'vertex_indices' indexes outside 0..{len(xyz) - 1}")
+    return xyz, faces, colors
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals float32 [V,3] (isolated vertices get (0,0,1))."""
+    v = vertices.astype(np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = np.zeros_like(v)
+    for j in range(3):
+        np.add.at(n, faces[:, j], fn)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    out = np.where(norm > 1e-12, n / np.maximum(norm, 1e-12), [0.0, 0.0, 1.0])
+    return out.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# small readers
+# --------------------------------------------------------------------------------------------
+
+
+def _read_json(path: Path) -> Any:
+    if not path.is_file():
+        raise ValueError(f"{path}: missing file")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: invalid JSON ({e})") from None
+
+
+def read_matrix(path: str | Path, shape: tuple[int, int] = (4, 4), field: str = "matrix") -> np.ndarray:
+    """A whitespace-separated float matrix text file (SensReader export) as float64 `shape`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: missing file")
+    try:
+        vals = np.array(path.read_text().split(), dtype=np.float64)
+    except ValueError:
+        raise ValueError(f"{path}: field '{field}' is not numeric") from None
+    if vals.size != shape[0] * shape[1]:
+        raise ValueError(f"{path}: field '{field}' must have {shape[0]}x{shape[1]} values, got {vals.size}")
+    return vals.reshape(shape)
+
+
+def write_matrix(path: str | Path, m: np.ndarray) -> None:
+    """Write a matrix the way SensReader does (one row per line, '%f')."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        for row in np.asarray(m, dtype=np.float64):
+            f.write(" ".join(f"{x:f}" for x in row) + "\n")
+
+
+def read_scan_info(path: str | Path) -> dict[str, str]:
+    """The `<scene>.txt` metadata file as a dict of strings."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: missing file")
+    out = {}
+    for ln in path.read_text(errors="replace").splitlines():
+        if "=" in ln:
+            k, v = ln.split("=", 1)
+            out[k.strip()] = v.strip()
+    return out
+
+
+def axis_alignment(info: dict[str, str], path: Path | str = "<scene>.txt") -> np.ndarray:
+    """The scan's `axisAlignment` 4x4 (identity when absent)."""
+    if "axisAlignment" not in info:
+        return np.eye(4)
+    try:
+        m = np.array(info["axisAlignment"].split(), dtype=np.float64)
+    except ValueError:
+        raise ValueError(f"{path}: field 'axisAlignment' is not numeric") from None
+    if m.size != 16 or not np.isfinite(m).all():
+        raise ValueError(f"{path}: field 'axisAlignment' must be 16 finite numbers")
+    return m.reshape(4, 4)
+
+
+@dataclass
+class LabelMap:
+    """`scannetv2-labels.combined.tsv`: raw category -> nyu40id and ScanNet label id -> nyu40id."""
+
+    raw_to_nyu40: dict[str, int]
+    id_to_nyu40: dict[int, int]
+
+    @classmethod
+    def read(cls, path: str | Path) -> LabelMap:
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"{path}: missing file")
+        raw, ids = {}, {}
+        with open(path, newline="") as f:
+            rd = csv.DictReader(f, delimiter="\t")
+            for col in ("raw_category", "nyu40id"):
+                if col not in (rd.fieldnames or []):
+                    raise ValueError(f"{path}: missing column '{col}'")
+            for i, row in enumerate(rd, start=2):
+                try:
+                    n = int(row["nyu40id"])
+                except (TypeError, ValueError):
+                    raise ValueError(f"{path}: line {i}: field 'nyu40id' is not an integer") from None
+                if not 0 <= n <= 40:
+                    raise ValueError(f"{path}: line {i}: field 'nyu40id' = {n} outside 0..40")
+                raw[row["raw_category"]] = n
+                if row.get("id", "").strip().isdigit():
+                    ids[int(row["id"])] = n
+        return cls(raw, ids)
+
+    def ids_to_nyu40(self, ids: np.ndarray) -> np.ndarray:
+        """Map ScanNet label ids (2D label-filt values) to NYU40 ids; unknown -> 0."""
+        lut_n = max(max(self.id_to_nyu40, default=0), int(ids.max(initial=0))) + 1
+        lut = np.zeros(lut_n, np.int64)
+        for k, v in self.id_to_nyu40.items():
+            lut[k] = v
+        return lut[np.clip(ids, 0, lut_n - 1)]
+
+
+def _check_nyu40(ids: np.ndarray, path: Path, field: str) -> np.ndarray:
+    ids = np.asarray(ids).astype(np.int64)
+    bad = (ids < 0) | (ids > 40)
+    if bad.any():
+        raise ValueError(f"{path}: field '{field}' has NYU40 id {int(ids[bad][0])} outside 0..40")
+    return ids
+
+
+# --------------------------------------------------------------------------------------------
+# mesh-level reader
+# --------------------------------------------------------------------------------------------
+
+
+def scan_files(scene_dir: str | Path) -> dict[str, Path]:
+    """Paths of the ScanNet files of one scan folder, by role."""
+    d = Path(scene_dir)
+    s = d.name
+    return {
+        "mesh": d / f"{s}_vh_clean_2.ply",
+        "labels": d / f"{s}_vh_clean_2.labels.ply",
+        "segs": d / f"{s}_vh_clean_2.0.010000.segs.json",
+        "aggregation": d / f"{s}.aggregation.json",
+        "info": d / f"{s}.txt",
+    }
+
+
+@dataclass
+class ScanNetMesh:
+    """A labelled scan mesh. vertices float32 [V,3] m; faces int64 [F,3]; colors uint8 [V,3];
+    semantic int64 [V] ScanNet-20 / -100; instance int64 [V] (0 none); segments int64 [V]."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+    semantic: np.ndarray
+    instance: np.ndarray
+    segments: np.ndarray
+    name: str
+    axis_alignment: np.ndarray
+
+    def to_scene(self) -> Scene:
+        """The vertices as a point `Scene` with area-weighted normals."""
+        return Scene(
+            coords=self.vertices,
+            colors=self.colors,
+            semantic=self.semantic,
+            instance=self.instance,
+            normals=vertex_normals(self.vertices, self.faces),
+            name=self.name,
+        )
+
+    def labeler(self, tolerance: float):
+        """Per-vertex `MeshLabeler` for label transfer to reconstructed voxels."""
+        from insconv.data.reconstruct import MeshLabeler
+
+        return MeshLabeler(self.vertices, self.faces, self.semantic, self.instance, tolerance, per_vertex=True)
+
+
+def read_scannet_mesh(
+    scene_dir: str | Path,
+    label_map: LabelMap | None = None,
+    labels: bool = True,
+    align: bool = False,
+) -> ScanNetMesh:
+    """Read one scan folder's mesh and labels.
+
+    label_map: from the tsv; when given, semantics come from aggregation raw categories.
+    labels: False for unlabelled scans (test split): semantic -100, instance 0.
+    align: apply `axisAlignment` from `<scene>.txt` to the vertices.
+    """
+    files = scan_files(scene_dir)
+    ply = read_ply(files["mesh"])
+    xyz, faces, colors = ply_mesh(files["mesh"], ply)
+    if colors is None:
+        raise ValueError(f"{files['mesh']}: element 'vertex' has no property 'red'/'green'/'blue'")
+    nv = len(xyz)
+    info = read_scan_info(files["info"]) if files["info"].is_file() else {}
+    align_m = axis_alignment(info, files["info"])
+    if align:
+        xyz = (xyz.astype(np.float64) @ align_m[:3, :3].T + align_m[:3, 3]).astype(np.float32)
+    semantic = np.full(nv, IGNORE_INDEX, np.int64)
+    instance = np.zeros(nv, np.int64)
+    segments = np.zeros(nv, np.int64)
+    if labels:
+        seg = _read_json(files["segs"])
+        if not isinstance(seg, dict) or "segIndices" not in seg:
+            raise ValueError(f"{files['segs']}: missing field 'segIndices'")
+        try:
+            segments = np.asarray(seg["segIndices"], dtype=np.int64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{files['segs']}: field 'segIndices' must be a list of integers") from None
+        if segments.shape != (nv,):
+            raise ValueError(
+                f"{files['segs']}: field 'segIndices' has {segments.size} entries, mesh has {nv} vertices"
+            )
+        agg = _read_json(files["aggregation"])
+        groups = agg.get("segGroups") if isinstance(agg, dict) else None
+        if not isinstance(groups, list):
+            raise ValueError(f"{files['aggregation']}: missing field 'segGroups'")
+        obj = np.full(nv, -1, np.int64)
+        nyu_from_groups = np.zeros(nv, np.int64)
+        uniq, inv = np.unique(segments, return_inverse=True)
+        for gi, g in enumerate(groups):
+            try:
+                oid = int(g["objectId"])
+                segs = np.asarray(g["segments"], dtype=np.int64).reshape(-1)
+                lab = str(g["label"])
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(
+                    f"{files['aggregation']}: segGroups[{gi}] needs fields 'objectId', 'segments', 'label'"
+                ) from None
+            if oid < 0:
+                raise ValueError(f"{files['aggregation']}: segGroups[{gi}] field 'objectId' is negative")
+            member = np.isin(uniq, segs)[inv]
+            obj[member] = oid
+            if label_map is not None:
+                nyu_from_groups[member] = label_map.raw_to_nyu40.get(lab, 0)
+        if label_map is not None:
+            nyu = nyu_from_groups
+        else:
+            lply = read_ply(files["labels"])
+            lv = lply.elements.get("vertex", {})
+            if "label" not in lv:
+                raise ValueError(f"{files['labels']}: element 'vertex' has no property 'label'")
+            if len(lv["label"]) != nv:
+                raise ValueError(
+                    f"{files['labels']}: field 'label' has {len(lv['label'])} vertices, mesh has {nv}"
+                )
+            nyu = _check_nyu40(lv["label"], files["labels"], "label")
+        semantic = nyu40_to_scannet20(nyu)
+        thing = np.isin(semantic, THING_CLASSES) & (obj >= 0)
+        instance = np.where(thing, obj + 1, 0)
+    return ScanNetMesh(
+        vertices=xyz, faces=faces, colors=colors, semantic=semantic, instance=instance,
+        segments=segments, name=Path(scene_dir).name, axis_alignment=align_m,
+    )  # fmt: skip
+
+
+def read_scannet_scene(scene_dir: str | Path, label_map: LabelMap | None = None, **kw: Any) -> Scene:
+    """The mesh vertices of one scan as a labelled point `Scene` (see `read_scannet_mesh`)."""
+    return read_scannet_mesh(scene_dir, label_map, **kw).to_scene()
+
+
+# --------------------------------------------------------------------------------------------
+# frames
+# --------------------------------------------------------------------------------------------
+
+
+def read_image(path: Path, field: str) -> np.ndarray:
+    if not path.is_file():
+        raise ValueError(f"{path}: missing file")
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return np.array(im)
+    except (OSError, SyntaxError, ValueError) as e:
+        raise ValueError(f"{path}: field '{field}' is not a readable image ({e})") from None
+
+
+def _frame_ids(folder: Path, ext: str) -> list[int]:
+    ids = []
+    for p in folder.glob(f"*{ext}"):
+        if re.fullmatch(r"\d+", p.stem):
+            ids.append(int(p.stem))
+    return sorted(ids)
+
+
+class ScanNetFrames(FrameSequence):
+    """Exported frames of one scan (`color/`, `depth/`, `pose/`, `intrinsic/`, optional
+    `label-filt/`, `instance-filt/`). Colour and labels are resampled to the depth size; the
+    intrinsic is the depth intrinsic.
+
+    Args:
+        scene_dir: the scan folder.
+        frame_step: keep every k-th exported frame.
+        max_frames: keep at most this many (after the step).
+        skip_invalid_poses: drop frames whose pose is non-finite (real ScanNet has some);
+            otherwise such a pose raises ValueError when read.
+        label_map: maps 2D ScanNet label ids -> NYU40 when given, else PNG values are NYU40 ids.
+        depth_shift: depth PNG units per metre.
+    """
+
+    def __init__(
+        self,
+        scene_dir: str | Path,
+        frame_step: int = 1,
+        max_frames: int | None = None,
+        skip_invalid_poses: bool = False,
+        label_map: LabelMap | None = None,
+        depth_shift: float = 1000.0,
+    ) -> None:
+        self.dir = Path(scene_dir)
+        self.name = self.dir.name
+        if frame_step < 1:
+            raise ValueError(f"ScanNetFrames {self.dir}: argument 'frame_step' must be >= 1")
+        for sub in ("color", "depth", "pose", "intrinsic"):
+            if not (self.dir / sub).is_dir():
+                raise ValueError(f"{self.dir / sub}: missing folder")
+        self.intrinsic = check_intrinsic(
+            read_matrix(self.dir / "intrinsic" / "intrinsic_depth.txt", field="intrinsic"),
+            str(self.dir / "intrinsic" / "intrinsic_depth.txt"),
+        )
+        ids = _frame_ids(self.dir / "pose", ".txt")
+        self._poses: dict[int, np.ndarray] = {}
+        if skip_invalid_poses:
+            keep = []
+            for i in ids:
+                m = read_matrix(self._pose_path(i), field="pose")
+                if np.isfinite(m).all():
+                    self._poses[i] = m
+                    keep.append(i)
+            ids = keep
+        ids = ids[::frame_step]
+        if max_frames is not None:
+            ids = ids[:max_frames]
+        self.ids = ids
+        self.depth_shift = float(depth_shift)
+        self.label_map = label_map
+        info_path = self.dir / f"{self.name}.txt"
+        info = read_scan_info(info_path) if info_path.is_file() else {}
+        if "depthWidth" in info and "depthHeight" in info:
+            try:
+                self.width, self.height = int(info["depthWidth"]), int(info["depthHeight"])
+            except ValueError:
+                raise ValueError(f"{info_path}: fields 'depthWidth'/'depthHeight' must be integers") from None
+        elif ids:
+            d = read_image(self._depth_path(ids[0]), "depth")
+            self.height, self.width = d.shape[:2]
+        else:
+            self.width = self.height = 0
+        self._has_labels = bool(ids) and (self.dir / "label-filt" / f"{ids[0]}.png").is_file()
+
+    def _pose_path(self, i: int) -> Path:
+        return self.dir / "pose" / f"{i}.txt"
+
+    def _depth_path(self, i: int) -> Path:
+        return self.dir / "depth" / f"{i}.png"
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def has_labels(self) -> bool:
+        return self._has_labels
+
+    def pose(self, i: int) -> np.ndarray:
+        fid = self.ids[self._index(i)]
+        m = self._poses.get(fid)
+        if m is None:
+            m = read_matrix(self._pose_path(fid), field="pose")
+        return check_pose(m, str(self._pose_path(fid)))
+
+    def frame(self, i: int) -> Frame:
+        fid = self.ids[self._index(i)]
+        dpath = self._depth_path(fid)
+        d = read_image(dpath, "depth")
+        if d.ndim != 2:
+            raise ValueError(f"{dpath}: field 'depth' must be a single-channel 16-bit PNG")
+        if d.shape != (self.height, self.width):
+            raise ValueError(
+                f"{dpath}: field 'depth' size mismatch: got {d.shape[1]}x{d.shape[0]}, "
+                f"expected {self.width}x{self.height}"
+            )
+        depth = d.astype(np.float32) / np.float32(self.depth_shift)
+        cpath = self.dir / "color" / f"{fid}.jpg"
+        color = read_image(cpath, "color")
+        if color.ndim != 3 or color.shape[2] < 3:
+            raise ValueError(f"{cpath}: field 'color' must be an RGB image")
+        color = _resize(color[..., :3], self.width, self.height, Image.BILINEAR)
+        sem = inst = None
+        if self._has_labels:
+            lpath = self.dir / "label-filt" / f"{fid}.png"
+            lab = _resize(read_image(lpath, "label").astype(np.int64), self.width, self.height, Image.NEAREST)
+            if self.label_map is not None:
+                lab = self.label_map.ids_to_nyu40(lab)
+            sem = nyu40_to_scannet20(_check_nyu40(lab, lpath, "label"))
+            ipath = self.dir / "instance-filt" / f"{fid}.png"
+            if ipath.is_file():
+                inst = _resize(read_image(ipath, "instance").astype(np.int64), self.width, self.height, Image.NEAREST)
+                inst = np.where(np.isin(sem, THING_CLASSES), inst, 0)
+        return check_frame(Frame(color, depth, sem, inst), self.width, self.height, str(dpath))
+
+
+def _resize(a: np.ndarray, w: int, h: int, resample: int) -> np.ndarray:
+    if a.shape[:2] == (h, w):
+        return a
+    if a.dtype == np.int64:
+        im = Image.fromarray(a.astype(np.int32), mode="I")
+        return np.array(im.resize((w, h), resample)).astype(np.int64)
+    return np.array(Image.fromarray(a).resize((w, h), resample))
+
+
+# --------------------------------------------------------------------------------------------
+# writer
+# --------------------------------------------------------------------------------------------
+
+
+def subdivide_faces(
+    vertices: np.ndarray, faces: np.ndarray, max_edge: float, max_iter: int = 40
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Longest-edge bisection until no edge exceeds `max_edge` (m), keeping the winding;
+    coincident vertices are merged (split edges may leave T-junctions, harmless here).
+
+    Returns vertices float32 [V',3], faces int64 [F',3], parent face index int64 [F'].
+    """
+    if not max_edge > 0:
+        raise ValueError(f"subdivide_faces: argument 'max_edge' must be > 0, got {max_edge}")
+    verts = [np.asarray(vertices, np.float64)]
+    nv = len(verts[0])
+    f = np.asarray(faces, np.int64)
+    parent = np.arange(len(f))
+    done_f, done_p = [], []
+    allv = verts[0]
+    for _ in range(max_iter):
+        tri = allv[f]
+        el = np.linalg.norm(tri - tri[:, [1, 2, 0]], axis=2)  # edge e: corner e -> corner e+1
+        longest = el.argmax(axis=1)
+        big = el[np.arange(len(f)), longest] > max_edge
+        done_f.append(f[~big])
+        done_p.append(parent[~big])
+        f, parent, longest = f[big], parent[big], longest[big]
+        if not len(f):
+            break
+        rows = np.arange(len(f))
+        a, b, c = f[rows, longest], f[rows, (longest + 1) % 3], f[rows, (longest + 2) % 3]
+        mid = 0.5 * (allv[a] + allv[b])
+        m = nv + np.arange(len(f))
+        nv += len(f)
+        allv = np.concatenate([allv, mid])
+        f = np.concatenate([np.stack([a, m, c], 1), np.stack([m, b, c], 1)])
+        parent = np.concatenate([parent, parent])
+    done_f.append(f)
+    done_p.append(parent)
+    fo, po = np.concatenate(done_f), np.concatenate(done_p)
+    _, first, inv = np.unique(np.round(allv / 1e-6).astype(np.int64), axis=0, return_index=True,
+                              return_inverse=True)  # fmt: skip
+    order = np.argsort(po, kind="stable")
+    return allv[first].astype(np.float32), inv.reshape(-1)[fo][order], po[order]
+
+
+def _unshare(room: Any) -> dict[str, np.ndarray]:
+    """Per-face attributes -> per-vertex ones by splitting vertices shared by differently
+    attributed faces. Returns vertices, faces (same order as the input), colors, semantic, instance."""
+    faces = np.asarray(room.faces, np.int64)
+    nf = len(faces)
+    if nf == 0:
+        raise ValueError(f"room {room.name!r}: field 'faces' is empty")
+    verts = np.asarray(room.vertices, np.float32)
+    if faces.min() < 0 or faces.max() >= len(verts):
+        raise ValueError(f"room {room.name!r}: field 'faces' indexes outside 'vertices'")
+    fc = np.asarray(room.face_colors, np.uint8)
+    fs = np.asarray(room.face_semantic, np.int64)
+    fi = np.asarray(room.face_instance, np.int64)
+    for f, a in (("face_colors", fc), ("face_semantic", fs), ("face_instance", fi)):
+        if len(a) != nf:
+            raise ValueError(f"room {room.name!r}: field '{f}' has {len(a)} rows, expected {nf} faces")
+    bad = (fs != IGNORE_INDEX) & ((fs < 0) | (fs >= len(SCANNET20_CLASSES)))
+    if bad.any():
+        raise ValueError(f"room {room.name!r}: field 'face_semantic' has id {int(fs[bad][0])} outside 0..19 / -100")
+    if (fi < 0).any():
+        raise ValueError(f"room {room.name!r}: field 'face_instance' has negative ids")
+    key = np.column_stack(
+        [faces.reshape(-1), np.repeat(fc.astype(np.int64), 3, axis=0), np.repeat(fs, 3), np.repeat(fi, 3)]
+    )
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    return {
+        "vertices": verts[uniq[:, 0]],
+        "faces": inv.reshape(nf, 3).astype(np.int64),
+        "colors": uniq[:, 1:4].astype(np.uint8),
+        "semantic": uniq[:, 4],
+        "instance": uniq[:, 5],
+    }
+
+
+def _segments(v: dict[str, np.ndarray], cell: float = 0.5) -> np.ndarray:
+    """Over-segmentation: vertices grouped by (instance, class, dominant normal axis, cell)."""
+    n = vertex_normals(v["vertices"], v["faces"])
+    ax = np.argmax(np.abs(n), axis=1)
+    bucket = ax * 2 + (n[np.arange(len(n)), ax] > 0)
+    c = np.floor(v["vertices"] / cell).astype(np.int64)
+    key = np.column_stack([v["instance"], v["semantic"], bucket, c])
+    return np.unique(key, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+
+
+SCENE_TYPES = {
+    "bedroom": "Bedroom / Hotel",
+    "living_room": "Living room / Lounge",
+    "office": "Office",
+    "kitchen": "Kitchen",
+    "bathroom": "Bathroom",
+    "classroom": "Classroom",
+}
+
+
+def write_scannet_mesh(
+    scene_dir: str | Path, room: Any, scene_type: str | None = None, max_edge: float | None = None
+) -> Path:
+    """Write a room mesh (RoomMesh fields) as the ScanNet mesh, labels, segments, aggregation
+    and `<scene>.txt` files in `scene_dir` (its name is the scene id). Returns `scene_dir`.
+
+    Per-face labels / colours become per-vertex ones (vertices shared by differently labelled
+    faces are split). `max_edge` (m): first subdivide long triangles so the vertices sample the
+    surface densely, as a ScanNet scan mesh does; None keeps the mesh (faces in input order).
+    """
+    d = Path(scene_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    name = d.name
+    files = scan_files(d)
+    if max_edge is not None:
+        sv, sf, parent = subdivide_faces(room.vertices, room.faces, max_edge)
+        room = SimpleNamespace(vertices=sv, faces=sf, face_colors=np.asarray(room.face_colors)[parent],
+                               face_semantic=np.asarray(room.face_semantic)[parent],
+                               face_instance=np.asarray(room.face_instance)[parent],
+                               instances=getattr(room, "instances", {}), name=room.name)  # fmt: skip
+    v = _unshare(room)
+    x, y, z = v["vertices"].T
+    r, g, b = v["colors"].T
+    alpha = np.full(len(x), 255, np.uint8)
+    write_ply(files["mesh"], {"x": x, "y": y, "z": z, "red": r, "green": g, "blue": b, "alpha": alpha},
+              v["faces"], comments=["insconv synthetic room"])  # fmt: skip
+    nyu = scannet20_to_nyu40(v["semantic"]).astype(np.uint16)
+    pal = np.zeros((len(x), 3), np.uint8)
+    ok = v["semantic"] >= 0
+    pal[ok] = SCANNET20_COLORS[v["semantic"][ok]]
+    write_ply(files["labels"], {"x": x, "y": y, "z": z, "red": pal[:, 0], "green": pal[:, 1],
+              "blue": pal[:, 2], "alpha": alpha, "label": nyu}, v["faces"],
+              comments=["insconv synthetic room"])  # fmt: skip
+    seg = _segments(v)
+    files["segs"].write_text(
+        json.dumps({"params": {"kThresh": "0.01", "segMinVerts": "20"}, "sceneId": name,
+                    "segIndices": seg.tolist()})
+    )  # fmt: skip
+    groups = []
+    inst_ids = sorted(int(i) for i in np.unique(v["instance"]) if i > 0)
+    instances = dict(getattr(room, "instances", {}) or {})
+    for i in inst_ids:
+        m = v["instance"] == i
+        cls = instances.get(i)
+        if cls is None:
+            vals, cnt = np.unique(v["semantic"][m], return_counts=True)
+            cls = int(vals[np.argmax(cnt)])
+        groups.append({"id": len(groups), "objectId": i - 1, "segments": np.unique(seg[m]).tolist(),
+                       "label": SCANNET20_CLASSES[cls] if cls >= 0 else "unknown"})  # fmt: skip
+    next_obj = (inst_ids[-1] if inst_ids else 0)
+    for cls in sorted(int(c) for c in np.unique(v["semantic"][(v["instance"] == 0) & ok])):
+        m = (v["instance"] == 0) & (v["semantic"] == cls)
+        groups.append({"id": len(groups), "objectId": next_obj, "segments": np.unique(seg[m]).tolist(),
+                       "label": SCANNET20_CLASSES[cls]})  # fmt: skip
+        next_obj += 1
+    files["aggregation"].write_text(
+        json.dumps({"sceneId": f"scannet.{name}", "appId": "insconv.synthetic.v1", "segGroups": groups,
+                    "segmentsFile": f"scannet.{files['segs'].name}"})
+    )  # fmt: skip
+    info = {"axisAlignment": " ".join(f"{x:f}" for x in np.eye(4).reshape(-1)),
+            "sceneType": SCENE_TYPES.get(scene_type or "", scene_type or "Misc.")}  # fmt: skip
+    _update_info(files["info"], info)
+    return d
+
+
+def _update_info(path: Path, values: dict[str, Any]) -> None:
+    info = read_scan_info(path) if path.is_file() else {}
+    info.update({k: str(v) for k, v in values.items()})
+    path.write_text("".join(f"{k} = {info[k]}\n" for k in sorted(info)))
+
+
+def write_scannet_frames(
+    scene_dir: str | Path,
+    intrinsic: np.ndarray,
+    width: int,
+    height: int,
+    frames: Iterable[tuple[np.ndarray, Frame]],
+    depth_shift: float = 1000.0,
+    jpeg_quality: int = 95,
+) -> int:
+    """Write posed frames as SensReader's export does (plus label-filt / instance-filt PNGs when
+    frames carry labels). `frames` yields (pose_c2w [4,4], frame); returns the frame count."""
+    d = Path(scene_dir)
+    k = check_intrinsic(intrinsic, f"{d}: intrinsic")
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        (d / sub).mkdir(parents=True, exist_ok=True)
+    k4 = np.eye(4)
+    k4[:3, :3] = k
+    for f in ("intrinsic_color.txt", "intrinsic_depth.txt"):
+        write_matrix(d / "intrinsic" / f, k4)
+    for f in ("extrinsic_color.txt", "extrinsic_depth.txt"):
+        write_matrix(d / "intrinsic" / f, np.eye(4))
+    n = 0
+    for i, (pose, fr) in enumerate(frames):
+        where = f"{d.name} frame {i}"
+        pose = check_pose(pose, where)
+        check_frame(fr, width, height, where)
+        Image.fromarray(fr.color).save(d / "color" / f"{i}.jpg", quality=jpeg_quality)
+        dm = np.where(np.isfinite(fr.depth), fr.depth, 0) * depth_shift
+        Image.fromarray(np.clip(np.rint(dm), 0, 65535).astype(np.uint16)).save(d / "depth" / f"{i}.png")
+        write_matrix(d / "pose" / f"{i}.txt", pose)
+        if fr.semantic is not None:
+            (d / "label-filt").mkdir(exist_ok=True)
+            nyu = scannet20_to_nyu40(fr.semantic).astype(np.uint16)
+            Image.fromarray(nyu).save(d / "label-filt" / f"{i}.png")
+        if fr.instance is not None:
+            (d / "instance-filt").mkdir(exist_ok=True)
+            if fr.instance.max(initial=0) > 65535 or fr.instance.min(initial=0) < 0:
+                raise ValueError(f"{where}: field 'instance' ids must be in 0..65535")
+            Image.fromarray(fr.instance.astype(np.uint16)).save(d / "instance-filt" / f"{i}.png")
+        n += 1
+    info_path = d / f"{d.name}.txt"
+    _update_info(info_path, {
+        "colorWidth": width, "colorHeight": height, "depthWidth": width, "depthHeight": height,
+        "fx_color": k[0, 0], "fy_color": k[1, 1], "mx_color": k[0, 2], "my_color": k[1, 2],
+        "fx_depth": k[0, 0], "fy_depth": k[1, 1], "mx_depth": k[0, 2], "my_depth": k[1, 2],
+        "numColorFrames": n, "numDepthFrames": n, "numIMUmeasurements": 0,
+    })  # fmt: skip
+    return n
+
+
+def write_split(root: str | Path, split: str, names: Iterable[str]) -> Path:
+    """Write `scannetv2_<split>.txt` (one scene per line) under `root`."""
+    p = Path(root) / f"scannetv2_{split}.txt"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text("".join(f"{n}\n" for n in names))
+    return p
+
+
+# --------------------------------------------------------------------------------------------
+# data set
+# --------------------------------------------------------------------------------------------
+
+
+class ScanNetDataset:
+    """A ScanNet v2 root (real or synthetic).
+
+    Args:
+        root: folder holding `scans/` (and `scans_test/`), split files, optional tsv.
+        split: 'train' | 'val' | 'test' | None (all scans found).
+        use_tsv: map labels via `scannetv2-labels.combined.tsv` when it exists.
+    """
+
+    TSV = "scannetv2-labels.combined.tsv"
+
+    def __init__(self, root: str | Path, split: str | None = None, use_tsv: bool = True) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise ValueError(f"{self.root}: missing data set folder")
+        tsv = self.root / self.TSV
+        self.label_map = LabelMap.read(tsv) if use_tsv and tsv.is_file() else None
+        self.split = split
+        if split is None:
+            self.names = sorted(
+                p.name for sub in ("scans", "scans_test") if (self.root / sub).is_dir()
+                for p in (self.root / sub).iterdir() if p.is_dir()
+            )  # fmt: skip
+        else:
+            self.names = read_split(self.root, split)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names)
+
+    def scan_dir(self, name: str) -> Path:
+        for sub in ("scans", "scans_test"):
+            p = self.root / sub / name
+            if p.is_dir():
+                return p
+        raise ValueError(f"{self.root / 'scans' / name}: missing scan folder")
+
+    def mesh(self, name: str, **kw: Any) -> ScanNetMesh:
+        d = self.scan_dir(name)
+        kw.setdefault("labels", d.parent.name != "scans_test")
+        return read_scannet_mesh(d, self.label_map, **kw)
+
+    def scene(self, name: str, **kw: Any) -> Scene:
+        return self.mesh(name, **kw).to_scene()
+
+    def frames(self, name: str, **kw: Any) -> ScanNetFrames:
+        kw.setdefault("label_map", self.label_map)
+        return ScanNetFrames(self.scan_dir(name), **kw)
+
+
+def read_split(root: str | Path, split: str) -> list[str]:
+    """Scene names of `scannetv2_<split>.txt` in `root` or `root/Tasks/Benchmark`."""
+    root = Path(root)
+    for p in (root / f"scannetv2_{split}.txt", root / "Tasks" / "Benchmark" / f"scannetv2_{split}.txt"):
+        if p.is_file():
+            names = [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+            for n in names:
+                if not re.fullmatch(r"[\w.-]+", n):
+                    raise ValueError(f"{p}: invalid scene name {n!r}")
+            return names
+    raise ValueError(f"{root / f'scannetv2_{split}.txt'}: missing split file")
+
+
+# --------------------------------------------------------------------------------------------
+# inspection
+# --------------------------------------------------------------------------------------------
+
+
+def instance_colors(instance: np.ndarray) -> np.ndarray:
+    """Distinct RGB uint8 [N,3] per instance id (golden-ratio hues); id 0 -> grey."""
+    import colorsys
+
+    inst = np.asarray(instance, np.int64)
+    ids, inv = np.unique(inst, return_inverse=True)
+    pal = np.array([colorsys.hsv_to_rgb((i * 0.618033988749895) % 1.0, 0.75, 0.95) for i in ids]) * 255
+    pal[ids == 0] = 110
+    return pal.astype(np.uint8)[inv.reshape(-1)]
+
+
+def scene_colors(scene: Scene, mode: str) -> np.ndarray:
+    """RGB uint8 [N,3] of a scene by `mode`: 'rgb', 'semantic' (ScanNet palette) or 'instance'."""
+    from insconv.data.labels import colorize
+
+    if mode == "rgb":
+        return scene.colors
+    if mode == "semantic":
+        return colorize(scene.semantic)
+    if mode == "instance":
+        return instance_colors(scene.instance)
+    raise ValueError(f"scene_colors: argument 'mode' must be 'rgb', 'semantic' or 'instance', got {mode!r}")
+
+
+def write_scene_ply(path: str | Path, scene: Scene, mode: str = "rgb") -> Path:
+    """Write a scene's points as a coloured binary PLY (x,y,z,red,green,blue[,nx,ny,nz],label,instance)."""
+    c = scene_colors(scene, mode)
+    props: dict[str, np.ndarray] = {"x": scene.coords[:, 0], "y": scene.coords[:, 1], "z": scene.coords[:, 2],
+                                    "red": c[:, 0], "green": c[:, 1], "blue": c[:, 2]}  # fmt: skip
+    if scene.normals is not None:
+        props.update(nx=scene.normals[:, 0], ny=scene.normals[:, 1], nz=scene.normals[:, 2])
+    props["label"] = scene.semantic.astype(np.int32)
+    props["instance"] = scene.instance.astype(np.int32)
+    write_ply(path, props, None, comments=[f"insconv scene {scene.name} coloured by {mode}"])
+    return Path(path)

@@ -1,0 +1,280 @@
+"""Append-only state: growth buffers, a growing coordinate index, sorted row-set helpers.
+
+Incremental inference never re-sorts or rebuilds scene-sized structures per frame: rows are
+appended (row ids stay stable until the next refresh), buffers grow geometrically (amortised
+O(1) per appended row) and the coordinate index is a voxel-block table whose block directory
+grows by the logarithmic method (amortised O(log #blocks) per new block).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from insconv.sparse.coords import DENSE_GRID_MAX_CELLS, pack_keys
+
+BLOCK_BITS = 3  # index blocks of 8^3 cells
+BLOCK_CELLS = 1 << (3 * BLOCK_BITS)
+_LOCAL_MASK = (1 << BLOCK_BITS) - 1
+
+
+class GrowBuffer:
+    """Rows ``[n, *row_shape]`` stored in a tensor with spare capacity.
+
+    ``resize(n)`` / ``append(values)`` grow the row count; rows past the old count read as
+    ``fill``. Reallocation happens only when capacity runs out and multiplies it by
+    ``growth``, so appending is amortised O(1) per row.
+    """
+
+    def __init__(self, row_shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | str,
+                 fill: float | int = 0, growth: float = 1.5, min_capacity: int = 64) -> None:
+        self.row_shape = tuple(row_shape)
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.fill = fill
+        self.growth = growth
+        self.min_capacity = min_capacity
+        self.n = 0
+        self.reallocations = 0
+        self._buf = torch.full((0, *self.row_shape), fill, dtype=dtype, device=self.device)
+
+    @property
+    def capacity(self) -> int:
+        return self._buf.shape[0]
+
+    @property
+    def data(self) -> Tensor:
+        """View of the ``n`` used rows (writes go to the buffer)."""
+        return self._buf[: self.n]
+
+    @property
+    def nbytes(self) -> int:
+        """Allocated bytes (capacity, not just used rows)."""
+        return self._buf.numel() * self._buf.element_size()
+
+    def _reserve(self, n: int) -> None:
+        if n <= self.capacity:
+            return
+        cap = max(n, int(self.capacity * self.growth), self.min_capacity)
+        buf = torch.full((cap, *self.row_shape), self.fill, dtype=self.dtype, device=self.device)
+        buf[: self.n] = self._buf[: self.n]
+        self._buf = buf
+        self.reallocations += 1
+
+    def resize(self, n: int) -> None:
+        """Grow to ``n`` rows (new rows hold ``fill``); shrinking raises ``ValueError``."""
+        if n < self.n:
+            raise ValueError(f"GrowBuffer only grows: has {self.n} rows, asked for {n}")
+        self._reserve(n)
+        self.n = n
+
+    def append(self, values: Tensor) -> Tensor:
+        """Append ``values [k, *row_shape]``; returns their row ids int64 ``[k]``."""
+        k = values.shape[0]
+        start = self.n
+        self.resize(start + k)
+        self._buf[start: start + k] = values.to(self.dtype)
+        return torch.arange(start, start + k, dtype=torch.int64, device=self.device)
+
+
+class _SortedRuns:
+    """int64 key -> int64 value map as a few sorted runs (the logarithmic method).
+
+    Inserting ``k`` keys adds a sorted run; runs are merged while the newest is at least half
+    the size of the one before, so there are at most ``log2(size)`` runs and each key is
+    merged O(log size) times overall.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.runs: list[tuple[Tensor, Tensor]] = []
+
+    def __len__(self) -> int:
+        return sum(k.numel() for k, _ in self.runs)
+
+    def lookup(self, keys: Tensor) -> Tensor:
+        out = torch.full(keys.shape, -1, dtype=torch.int64, device=keys.device)
+        for rk, rv in self.runs:
+            pos = torch.searchsorted(rk, keys).clamp_(max=rk.numel() - 1)
+            out = torch.where(rk[pos] == keys, rv[pos], out)
+        return out
+
+    def insert(self, keys: Tensor, values: Tensor) -> None:
+        """Insert absent, unique ``keys [k]`` with ``values [k]``."""
+        if keys.numel() == 0:
+            return
+        k, order = torch.sort(keys)
+        self.runs.append((k, values[order]))
+        while len(self.runs) > 1 and 2 * self.runs[-1][0].numel() >= self.runs[-2][0].numel():
+            (k1, v1), (k2, v2) = self.runs[-2], self.runs.pop()
+            k, order = torch.sort(torch.cat([k1, k2]))
+            self.runs[-1] = (k, torch.cat([v1, v2])[order])
+
+    @property
+    def nbytes(self) -> int:
+        return sum(k.numel() * 8 + v.numel() * 8 for k, v in self.runs)
+
+
+class SiteSet:
+    """Append-only set of unique coordinates ``[n, 4]`` (batch, x, y, z) with stable rows.
+
+    ``append`` adds new coordinates as rows ``n..n+k-1``; ``lookup`` maps coordinates to rows
+    (-1 when absent). While the padded bounding box has at most ``max_dense_cells`` cells the
+    index is a dense int32 grid whose box grows by ``margin`` of its extent on each side that
+    overflows (amortised: O(log extent) regrowths), so neighbour queries are one add and one
+    gather. Beyond that it switches to 8^3 voxel blocks: a block directory (sorted runs,
+    amortised O(log #blocks) per new block) plus a dense table per block (2 KiB per block).
+    """
+
+    def __init__(self, device: torch.device | str = "cpu", max_dense_cells: int = DENSE_GRID_MAX_CELLS,
+                 margin: float = 0.25, pad: int = 2) -> None:
+        self.device = torch.device(device)
+        self.coords = GrowBuffer((4,), torch.int32, self.device, min_capacity=256)
+        self.max_dense_cells = max_dense_cells
+        self.margin = margin
+        self.pad = pad
+        self.regrids = 0
+        self._grid: Tensor | None = None
+        self._lo = self._hi = self._strides = None
+        self._blocks: _SortedRuns | None = None
+        self._table: GrowBuffer | None = None
+
+    @property
+    def n(self) -> int:
+        return self.coords.n
+
+    @property
+    def dense(self) -> bool:
+        return self._grid is not None
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the coordinates and the index."""
+        b = self.coords.nbytes
+        if self._grid is not None:
+            b += self._grid.numel() * 4
+        if self._table is not None:
+            b += self._table.nbytes + self._blocks.nbytes
+        return b
+
+    # -- dense grid -------------------------------------------------------------------
+    def _flat(self, c: Tensor) -> Tensor:
+        return ((c - self._lo) * self._strides).sum(dim=-1)
+
+    def _regrid(self, lo: Tensor, hi: Tensor) -> bool:
+        """Dense grid over ``[lo, hi]`` (int64 [4]); False (no change) if it has too many cells."""
+        dims = (hi - lo + 1).tolist()
+        cells = dims[0] * dims[1] * dims[2] * dims[3]
+        if cells > self.max_dense_cells:
+            return False
+        self._lo, self._hi = lo, hi
+        self._strides = torch.tensor([dims[1] * dims[2] * dims[3], dims[2] * dims[3], dims[3], 1],
+                                     dtype=torch.int64, device=self.device)
+        self._grid = torch.full((cells,), -1, dtype=torch.int32, device=self.device)
+        if self.n:
+            self._grid[self._flat(self.coords.data.to(torch.int64))] = torch.arange(
+                self.n, dtype=torch.int32, device=self.device)
+        self.regrids += 1
+        return True
+
+    def _fit_box(self, new: Tensor) -> bool:
+        """Make the dense box cover ``new`` (int64 [k, 4]) with padding; False if too large."""
+        nlo, nhi = new.min(dim=0).values, new.max(dim=0).values
+        nlo[1:] -= self.pad
+        nhi[1:] += self.pad
+        if self._grid is None:
+            lo, hi = nlo, nhi
+        else:
+            if bool((nlo >= self._lo).all() and (nhi <= self._hi).all()):
+                return True
+            ext = (self._hi - self._lo + 1).to(torch.float64)
+            grow = torch.ceil(ext * self.margin).to(torch.int64)
+            grow[0] = 0
+            lo = torch.where(nlo < self._lo, torch.minimum(nlo, self._lo - grow), self._lo)
+            hi = torch.where(nhi > self._hi, torch.maximum(nhi, self._hi + grow), self._hi)
+        return self._regrid(lo, hi)
+
+    # -- voxel blocks -----------------------------------------------------------------
+    @staticmethod
+    def _split(c: Tensor) -> tuple[Tensor, Tensor]:
+        blk = c.clone()
+        blk[..., 1:] = c[..., 1:] >> BLOCK_BITS
+        local = (((c[..., 1] & _LOCAL_MASK) << (2 * BLOCK_BITS))
+                 | ((c[..., 2] & _LOCAL_MASK) << BLOCK_BITS) | (c[..., 3] & _LOCAL_MASK))
+        return pack_keys(blk), local
+
+    def _to_blocks(self) -> None:
+        self._grid = None
+        self._blocks = _SortedRuns(self.device)
+        self._table = GrowBuffer((BLOCK_CELLS,), torch.int32, self.device, fill=-1, min_capacity=16)
+        if self.n:
+            self._block_insert(self.coords.data.to(torch.int64),
+                               torch.arange(self.n, dtype=torch.int64, device=self.device))
+
+    def _block_insert(self, c: Tensor, rows: Tensor) -> None:
+        bkey, local = self._split(c)
+        bid = self._blocks.lookup(bkey)
+        miss = bid < 0
+        if bool(miss.any()):
+            new_keys, inverse = torch.unique(bkey[miss], return_inverse=True)
+            start = self._table.n
+            self._table.resize(start + new_keys.numel())
+            ids = torch.arange(start, start + new_keys.numel(), dtype=torch.int64, device=self.device)
+            self._blocks.insert(new_keys, ids)
+            bid[miss] = ids[inverse]
+        self._table.data[bid, local] = rows.to(torch.int32)
+
+    # -- public -----------------------------------------------------------------------
+    def append(self, new_coords: Tensor) -> Tensor:
+        """Append coordinates ``[k, 4]`` that are unique and absent; returns rows int64 ``[k]``."""
+        k = new_coords.shape[0]
+        if k == 0:
+            return torch.zeros(0, dtype=torch.int64, device=self.device)
+        c = new_coords.to(torch.int64)
+        if self._table is None and not self._fit_box(c):
+            self._to_blocks()
+        rows = self.coords.append(new_coords.to(torch.int32))
+        if self._grid is not None:
+            self._grid[self._flat(c)] = rows.to(torch.int32)
+        else:
+            self._block_insert(c, rows)
+        return rows
+
+    def lookup(self, query: Tensor) -> Tensor:
+        """Row (int64) of each coordinate ``[..., 4]``, -1 where absent."""
+        shape = query.shape[:-1]
+        if self.n == 0 or query.numel() == 0:
+            return torch.full(shape, -1, dtype=torch.int64, device=query.device)
+        q = query.to(torch.int64)
+        if self._grid is not None:
+            inside = ((q >= self._lo) & (q <= self._hi)).all(dim=-1)
+            flat = torch.where(inside, self._flat(q), torch.zeros((), dtype=torch.int64, device=q.device))
+            found = self._grid[flat].to(torch.int64)
+            return torch.where(inside, found, torch.full_like(found, -1))
+        bkey, local = self._split(q)
+        bid = self._blocks.lookup(bkey)
+        found = self._table.data[bid.clamp(min=0), local].to(torch.int64)
+        return torch.where(bid >= 0, found, torch.full_like(found, -1))
+
+    def neighbours(self, rows: Tensor, offsets: Tensor) -> Tensor:
+        """Rows of ``coords[rows] + offsets``: int64 ``[M, K]`` (-1 absent); offsets ``[K, 3]``."""
+        base = self.coords.data[rows].to(torch.int64)
+        if self._grid is not None and int(offsets.abs().max()) <= self.pad:
+            # every base row lies inside the box shrunk by `pad`, so no bounds check is needed
+            off = (offsets.to(torch.int64) * self._strides[1:]).sum(dim=1)
+            return self._grid[self._flat(base)[:, None] + off[None, :]].to(torch.int64)
+        q = base[:, None, :].repeat(1, offsets.shape[0], 1)
+        q[:, :, 1:] += offsets.to(torch.int64)[None]
+        return self.lookup(q)
+
+
+def positions(sorted_set: Tensor, query: Tensor) -> Tensor:
+    """Position of each ``query`` value in the sorted unique int64 ``sorted_set``, -1 if absent.
+
+    Negative query values (the -1 of a failed lookup) map to -1.
+    """
+    if sorted_set.numel() == 0 or query.numel() == 0:
+        return torch.full(query.shape, -1, dtype=torch.int64, device=query.device)
+    pos = torch.searchsorted(sorted_set, query).clamp_(max=sorted_set.numel() - 1)
+    hit = (sorted_set[pos] == query) & (query >= 0)
+    return torch.where(hit, pos, torch.full_like(pos, -1))

@@ -1,0 +1,23 @@
+"""Lightning glue: the LightningModule (``insconv.lit.module``), LR schedules, callbacks, and a
+Lightning-free checkpoint reader (``insconv.lit.checkpoint``). Importing the package imports
+neither Lightning nor Hydra."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
+
+    from insconv.models import InsConvNet
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> InsConvNet:
+    """The trained network of a training checkpoint (eval mode), read with weights_only=True."""
+    from insconv.lit.checkpoint import load_network
+
+    return load_network(path, map_location)[0]
+
+
+__all__ = ["load_model"]

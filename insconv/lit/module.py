@@ -1,0 +1,188 @@
+"""LightningModule: InsConvNet + InsConvLoss, AdamW/Adam with a per-step schedule, validation
+mIoU / mAcc per class, validation loss terms and uncertainty AUROC.
+
+Every constructor argument is a plain number, string, list or dict (specs with ``_target_``
+for the loss, optimizer and scheduler), so ``save_hyperparameters`` stores primitives and
+``load_from_checkpoint(..., weights_only=True)`` works.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from hydra.utils import instantiate
+from lightning.pytorch import LightningModule
+from torch import Tensor
+from torchmetrics import MeanMetric, SumMetric
+from torchmetrics.classification import BinaryAUROC
+
+from insconv.data.collate import GroupBatch
+from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES, SCANNET20_CLASSES
+from insconv.losses import InsConvLoss, LossTargets, uncertainty_targets
+from insconv.metrics import SemanticMetrics
+from insconv.models import InsConvNet, SegmentationOutput
+
+LOGGED_TERMS = ("total", "semantic", "discriminative", "disc_pull", "disc_push", "disc_reg",
+                "uncertainty", "consistency", "uncertainty_pos_rate")  # fmt: skip
+DEFAULT_OPTIMIZER = {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 1e-4}
+
+
+def _spec(d: dict | None, what: str) -> dict | None:
+    if d is None:
+        return None
+    if not isinstance(d, dict):
+        raise ValueError(f"{what}: expected a plain dict (use _convert_: all), got {type(d).__name__}")
+    return dict(d)
+
+
+class InsConvLitModule(LightningModule):
+    """Training / validation of :class:`InsConvNet` on :class:`GroupBatch` batches.
+
+    Args:
+        in_channels, m, levels, reps, num_classes, embed_dim: the network (see InsConvNet).
+        loss: InsConvLoss keyword arguments, optionally with ``_target_``.
+        optimizer: spec with ``_target_`` (torch.optim class) and its arguments; weight decay
+            is not applied to 1-D parameters (norms, biases).
+        scheduler: None or spec with ``_target_`` (a function of ``(optimizer, total_steps,
+            ...)``, see :mod:`insconv.lit.schedules`) and ``interval`` (step | epoch).
+        class_names: names for per-class metrics (default ScanNet-20).
+        ignore_index: label ignored by metrics.
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 3,
+        m: int = 16,
+        levels: int = 5,
+        reps: int = 1,
+        num_classes: int = NUM_CLASSES,
+        embed_dim: int = 8,
+        loss: dict | None = None,
+        optimizer: dict | None = None,
+        scheduler: dict | None = None,
+        class_names: Sequence[str] | None = None,
+        ignore_index: int = IGNORE_INDEX,
+    ) -> None:
+        super().__init__()
+        loss, optimizer, scheduler = _spec(loss, "loss"), _spec(optimizer, "optimizer"), _spec(scheduler, "scheduler")
+        if class_names is None:
+            class_names = list(SCANNET20_CLASSES[:num_classes]) if num_classes <= NUM_CLASSES else None
+        class_names = [str(c) for c in class_names] if class_names is not None else [str(i) for i in range(num_classes)]
+        if len(class_names) != num_classes:
+            raise ValueError(f"class_names: {len(class_names)} names for {num_classes} classes")
+        self.save_hyperparameters(
+            {"in_channels": int(in_channels), "m": int(m), "levels": int(levels), "reps": int(reps),
+             "num_classes": int(num_classes), "embed_dim": int(embed_dim), "loss": loss,
+             "optimizer": optimizer, "scheduler": scheduler, "class_names": class_names,
+             "ignore_index": int(ignore_index)}  # fmt: skip
+        )
+        self.net = InsConvNet(int(in_channels), int(m), int(levels), int(reps), int(num_classes), int(embed_dim))
+        self.criterion = self._build_loss(loss)
+        self.class_names = class_names
+        self.val_terms = torch.nn.ModuleDict({k: MeanMetric() for k in LOGGED_TERMS})
+        self.val_complete = SemanticMetrics(num_classes, ignore_index)
+        self.val_partial = SemanticMetrics(num_classes, ignore_index)
+        self.val_auroc = BinaryAUROC(thresholds=200)
+        self.val_unc_pos = SumMetric()
+        self.val_unc_count = SumMetric()
+
+    @staticmethod
+    def _build_loss(spec: dict | None) -> InsConvLoss:
+        spec = dict(spec or {})
+        if "_target_" in spec:
+            return instantiate(spec, _convert_="all")
+        return InsConvLoss(**spec)
+
+    # ------------------------------------------------------------------ forward / losses
+    def forward(self, batch: GroupBatch) -> SegmentationOutput:
+        return self.net(batch.sparse())
+
+    @staticmethod
+    def targets(batch: GroupBatch) -> LossTargets:
+        return LossTargets(batch.batch, batch.semantic, batch.instance, batch.corr)
+
+    def training_step(self, batch: GroupBatch, batch_idx: int) -> Tensor:
+        out = self(batch)
+        loss, terms = self.criterion(out, self.targets(batch))
+        # keep every head in the graph when its term has weight 0 (DDP needs a gradient for
+        # every parameter); adds exactly zero
+        loss = loss + 0.0 * (out.uncertainty.sum() + out.embedding.sum() + out.logits.sum())
+        logged = {f"train/{k}": terms[k] for k in LOGGED_TERMS}
+        self.log_dict(logged, on_step=True, on_epoch=True, batch_size=batch.num_groups)
+        self.log("train/voxels", float(batch.coords.shape[0]), on_step=True, on_epoch=False,
+                 batch_size=batch.num_groups)  # fmt: skip
+        return loss
+
+    # ------------------------------------------------------------------ validation
+    def validation_step(self, batch: GroupBatch, batch_idx: int) -> None:
+        out = self(batch)
+        _, terms = self.criterion(out, self.targets(batch))
+        for k in LOGGED_TERMS:
+            self.val_terms[k].update(terms[k], weight=batch.num_groups)
+        complete = batch.row_complete
+        pred = out.logits.argmax(1)
+        self.val_complete.update(pred[complete], batch.semantic[complete])
+        self.val_partial.update(pred[~complete], batch.semantic[~complete])
+        rows = torch.nonzero(batch.corr >= 0).squeeze(1)
+        if rows.numel():
+            t = uncertainty_targets(out.logits[rows], out.embedding[rows], out.logits, out.embedding,
+                                    batch.corr[rows], self.criterion.uncertainty_threshold)  # fmt: skip
+            target = t.target.long()
+            self.val_auroc.update(torch.sigmoid(out.uncertainty[rows]), target)
+            self.val_unc_pos.update(target.sum().float())
+            self.val_unc_count.update(torch.tensor(float(rows.numel()), device=target.device))
+
+    def on_validation_epoch_end(self) -> None:
+        log: dict[str, Tensor | float] = {}
+        for k in LOGGED_TERMS:
+            log[f"val/{k}"] = self.val_terms[k].compute()
+            self.val_terms[k].reset()
+        for prefix, metric in (("", self.val_complete), ("_partial", self.val_partial)):
+            s = metric.compute()
+            log[f"val/miou{prefix}"] = _finite(s["miou"])
+            log[f"val/macc{prefix}"] = _finite(s["macc"])
+            log[f"val/oacc{prefix}"] = _finite(s["oacc"])
+            if not prefix:
+                for c, name in enumerate(self.class_names):
+                    if not math.isnan(float(s["iou"][c])):
+                        log[f"val_iou/{name.replace(' ', '_')}"] = float(s["iou"][c])
+                    if not math.isnan(float(s["acc"][c])):
+                        log[f"val_acc/{name.replace(' ', '_')}"] = float(s["acc"][c])
+            metric.reset()
+        pos, count = float(self.val_unc_pos.compute()), float(self.val_unc_count.compute())
+        if 0 < pos < count:  # AUROC is defined only with both classes present
+            log["val/unc_auroc"] = self.val_auroc.compute()
+        log["val/unc_pos_rate"] = pos / count if count > 0 else 0.0
+        self.val_auroc.reset()
+        self.val_unc_pos.reset()
+        self.val_unc_count.reset()
+        self.log_dict({k: torch.as_tensor(v, dtype=torch.float32, device=self.device) for k, v in log.items()},
+                      sync_dist=True)  # fmt: skip
+
+    # ------------------------------------------------------------------ optimisation
+    def configure_optimizers(self) -> Any:
+        spec = dict(self.hparams.optimizer or DEFAULT_OPTIMIZER)
+        wd = float(spec.pop("weight_decay", 0.0))
+        decay = [p for p in self.parameters() if p.requires_grad and p.dim() > 1]
+        no_decay = [p for p in self.parameters() if p.requires_grad and p.dim() <= 1]
+        groups = [{"params": decay, "weight_decay": wd}, {"params": no_decay, "weight_decay": 0.0}]
+        opt = instantiate(spec, params=groups, _convert_="all")
+        sched = self.hparams.scheduler
+        if not sched:
+            return opt
+        sched = dict(sched)
+        interval = sched.pop("interval", "step")
+        if interval not in ("step", "epoch"):
+            raise ValueError(f"scheduler: field 'interval' must be step|epoch, got {interval!r}")
+        total = int(self.trainer.estimated_stepping_batches) if interval == "step" else int(self.trainer.max_epochs)
+        scheduler = instantiate(sched, optimizer=opt, total_steps=max(1, total), _convert_="all")
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": scheduler, "interval": interval}}
+
+
+def _finite(x: Tensor) -> float:
+    """NaN (no labelled voxel) becomes 0 so monitors and loggers always see a number."""
+    v = float(x)
+    return 0.0 if math.isnan(v) else v

@@ -1,0 +1,170 @@
+"""The paper's ablations (Tables 4-7) on a set of sequences, written to ``docs/RESULTS.md``.
+
+- Table 4 (effect of INS-Conv): ``frustum`` (standard sparse conv on the frustum's voxels),
+  ``ins``, ``ins_np`` and ``exact`` (= full propagation), all without uncertainty selection;
+  our extra rows: the ``full`` per-frame baseline and ``blocks`` re-inference.
+- Table 5 (approximation error): per-frame MSE of the last-layer features against a full
+  forward of the current scene, averaged over frames, for ``ins`` and ``ins_np``; at the
+  updated sites (the sites INS-Conv computes) and over all voxels.
+- Table 6 (temporal consistency loss): ``ins_np+unc`` with a model trained with and one
+  trained without the consistency term.
+- Table 7 (uncertainty-guided selection): ``ins_np`` vs ``ins_np+unc``: accuracy, network
+  time per frame on this machine's device, input points per frame.
+
+Plus a plot of mIoU / AP50 against frames integrated per method and stage-timing bars.
+"""
+
+from __future__ import annotations
+
+import platform
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from insconv.online.pipeline import OnlinePipeline
+from insconv.online.report import md_table, plot_curves, plot_timing_bars, write_json
+from insconv.online.runner import MethodRun, RunSettings, SequenceInput, run_methods
+
+TABLE4 = ("frustum", "ins", "ins_np", "exact")
+EXTRA4 = ("full", "blocks")
+TABLE5 = ("ins", "ins_np")
+TABLE7 = ("ins_np", "ins_np+unc")
+
+PipelineFactory = Callable[..., OnlinePipeline]  # (method, uncertainty, **config overrides)
+
+
+@dataclass
+class AblationSpec:
+    """What to run.
+
+    main: pipeline factory with the main model, ``(method, uncertainty, **overrides)``.
+    no_consistency: the same with a model trained without the consistency loss (Table 6), or
+    None. sequences: the evaluation sequences (synthetic val set). settings: run settings.
+    out_dir: json + figures. results_md: the markdown written. setup: lines describing data,
+    model and command for the header. device: where the networks run (for the Table 7 header).
+    """
+
+    main: PipelineFactory
+    sequences: Sequence[SequenceInput]
+    settings: RunSettings
+    out_dir: Path
+    results_md: Path
+    no_consistency: PipelineFactory | None = None
+    setup: list[str] = field(default_factory=list)
+    device: str = "cpu"
+
+
+def _with_drift(factory: PipelineFactory) -> Callable[[str, bool], OnlinePipeline]:
+    """Measure drift every frame for the Table 5 methods (outside the timed stages)."""
+
+    def make(method: str, uncertainty: bool) -> OnlinePipeline:
+        if method in TABLE5 and not uncertainty:
+            return factory(method, uncertainty, drift_every=1)
+        return factory(method, uncertainty)
+
+    return make
+
+
+def table5_rows(runs: Mapping[str, MethodRun]) -> list[list[Any]]:
+    """``[method, MSE updated (1e-3), MSE all (1e-3), KL (1e-3), frames]`` for ``ins`` / ``ins_np``."""
+    rows = []
+    for label in TABLE5:
+        if label not in runs:
+            continue
+        per = runs[label].drift()  # drift_every = 1: one measurement per frame (any kind)
+        if not per:
+            continue
+        rows.append([
+            {"ins": "w/o neighbor prop. (ins)", "ins_np": "ours (ins_np)"}[label],
+            1e3 * float(np.mean([d["updated"]["mse"] for d in per])),
+            1e3 * float(np.mean([d["all"]["mse"] for d in per])),
+            1e3 * float(np.mean([d["all"]["kl"] for d in per])),
+            len(per),
+        ])  # fmt: skip
+    return rows
+
+
+def run_ablation(spec: AblationSpec) -> dict[str, Any]:
+    """Run every ablation, write ``spec.results_md`` and ``spec.out_dir/ablation.json``."""
+    labels = [*TABLE4, *EXTRA4, "ins_np+unc"]
+    main = run_methods(labels, _with_drift(spec.main), spec.sequences, spec.settings)
+    nocons = None
+    if spec.no_consistency is not None:
+        nocons = run_methods(["ins_np+unc"], spec.no_consistency, spec.sequences, spec.settings)
+
+    out = Path(spec.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md_path = Path(spec.results_md)
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    fig_dir = md_path.parent / "figures"
+    curves = {k: main[k].curve() for k in labels}
+    curve_png = plot_curves(curves, ["miou", "ap50"], fig_dir / "online_curves.png",
+                            "accuracy vs frames integrated")
+    timing_png = plot_timing_bars({k: main[k].timing for k in labels}, fig_dir / "online_timing.png",
+                                  "stage time per frame")
+
+    def acc(run: MethodRun) -> list[Any]:
+        m = run.metrics
+        return [m.get("miou"), m.get("ap50"), m.get("ap"), m.get("ap25")]
+
+    md = ["# Results: online ablations (paper Tables 4-7 analogues)\n"]
+    md += [f"- {s}" for s in spec.setup]
+    md.append(f"- machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+              f"{torch.get_num_threads()} CPU threads\n")  # fmt: skip
+    md.append("Regenerate with the command above; every number below comes from that run.\n")
+
+    md.append("## Table 4: effect of INS-Conv\n")
+    names4 = {"frustum": "w/o INS-Conv (frustum)", "ins": "INS-Conv, w/o neighbor prop. (ins)",
+              "ins_np": "INS-Conv + neighbor prop. (ins_np)", "exact": "full propagation (exact)",
+              "full": "full forward every frame (full)", "blocks": "block re-inference (blocks)"}  # fmt: skip
+    md.append(md_table(["method", "mIoU", "AP50", "AP", "AP25"],
+                       [[names4[k], *acc(main[k])] for k in (*TABLE4, *EXTRA4)]))  # fmt: skip
+    md.append("\nThe first four rows are the paper's; the last two are our baselines (`full`, `blocks`). "
+              "All without uncertainty selection.\n")
+
+    md.append("## Table 5: approximation error to full propagation\n")
+    rows5 = table5_rows(main)
+    md.append(md_table(["method", "MSE at updated sites (1e-3)", "MSE all voxels (1e-3)",
+                        "KL all voxels (1e-3)", "frames"], rows5, digits=3))  # fmt: skip
+    md.append("\nPer-frame MSE of the last-layer features against a full forward of the current "
+              "scene, averaged over frames (the paper's definition); refreshes as configured.\n")
+
+    md.append("## Table 6: temporal consistency constraint\n")
+    if nocons is not None:
+        md.append(md_table(["model", "AP50", "mIoU", "AP"], [
+            ["w/o consist.", nocons["ins_np+unc"].metrics.get("ap50"), nocons["ins_np+unc"].metrics.get("miou"),
+             nocons["ins_np+unc"].metrics.get("ap")],
+            ["ours", main["ins_np+unc"].metrics.get("ap50"), main["ins_np+unc"].metrics.get("miou"),
+             main["ins_np+unc"].metrics.get("ap")],
+        ]))  # fmt: skip
+    else:
+        md.append("Not run: no model trained without the consistency loss was given "
+                  "(`online.ablation.no_consistency.artifact` / `.checkpoint`).\n")
+
+    md.append("\n## Table 7: uncertainty-guided input selection\n")
+    rows7 = []
+    for k, name in (("ins_np", "w/o uncert."), ("ins_np+unc", "ours")):
+        t, m = main[k].timing, main[k].metrics
+        rows7.append([name, m.get("miou"), m.get("ap50"), t.get("network_ms"), t.get("points")])
+    md.append(md_table(["method", "mIoU", "AP50", f"network ms / frame ({spec.device})", "#pts / frame"], rows7))
+
+    md.append("\n## Accuracy vs frames integrated\n")
+    md.append(f"![curves]({curve_png.relative_to(md_path.parent).as_posix()})\n")
+    md.append("## Stage timings per frame\n")
+    from insconv.online.report import TIMING_HEADERS, timing_rows
+
+    md.append(md_table(TIMING_HEADERS, timing_rows({k: main[k].timing for k in labels})))
+    md.append(f"\n![timings]({timing_png.relative_to(md_path.parent).as_posix()})\n")
+    skipped = sum(r.skipped for r in main.values())
+    md.append(f"\nSkipped frames (all methods): {skipped}.\n")
+    md_path.write_text("\n".join(md))
+
+    summary = {"main": {k: r.summary() for k, r in main.items()},
+               "no_consistency": None if nocons is None else {k: r.summary() for k, r in nocons.items()},
+               "table5": rows5}  # fmt: skip
+    write_json(out / "ablation.json", summary)
+    return summary

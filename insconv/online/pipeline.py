@@ -1,0 +1,523 @@
+"""The per-frame online segmentation pipeline (INS-Conv Sec. 3.4) and its baselines.
+
+One :meth:`OnlinePipeline.process` call per RGB-D frame:
+
+1. ``tsdf``: integrate the frame into the TSDF (:class:`insconv.data.reconstruct.TSDFReconstructor`)
+   and apply its change set (new voxels + voxels whose features changed beyond the
+   reconstruction's thresholds) to the :class:`~insconv.online.voxels.VoxelScene`.
+2. ``selection``: choose the network input (see *methods* below).
+3. ``network``: run it; outputs cover the *updated* voxels.
+4. ``clustering``: cluster the updated voxels into current instances (embeddings + spatial
+   connectivity, thing classes only).
+5. ``fusion``: fuse them into the global instance set (similarity S, alpha).
+6. ``semantic``: force each voxel of a global instance to the instance's majority label and
+   fuse the frame's semantics into the per-voxel fused state.
+
+Incremental methods also run a full refresh every ``refresh_every`` frames (``refresh`` stage):
+the frame's incremental step runs as usual, then a full forward of the current scene resets
+every cache. Its outputs only measure the drift (``use_refresh_outputs=False``, the paper's
+protocol) or replace the frame's outputs (``True``).
+
+Methods:
+
+- ``full``: full forward + full clustering of the whole current scene each frame (no temporal
+  fusion: semantics and instances are those of the frame).
+- ``frustum``: standard sparse conv on the voxels inside the current view frustum only
+  (the paper's "without INS-Conv" row); fusion as for the incremental methods.
+- ``blocks``: map-based block re-inference: every ``block_size``^3 block the frame touched is
+  re-inferred on its own (blocks are independent batch items) and its voxels' labels are
+  overwritten (``latest`` semantics, no majority forcing); instances as for the others.
+- ``ins``, ``ins_np``, ``exact``: incremental inference in that mode, input = the change set,
+  optionally filtered by uncertainty (:mod:`insconv.online.selection`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor
+from insconv.metrics.approx_error import approx_error
+from insconv.models import SegmentationOutput
+from insconv.online.clustering import InstanceClusterer
+from insconv.online.instance_fusion import InstanceFusion
+from insconv.online.selection import changed_only, frustum_mask, select_inputs, voxel_centres
+from insconv.online.semantic_fusion import SemanticFusion
+from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
+from insconv.online.voxels import GrowArray, VoxelScene, feature_channels
+
+METHODS = ("full", "frustum", "blocks", "ins", "ins_np", "exact")
+STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
+IGNORE_LABEL = -100
+
+
+def method_label(method: str, uncertainty: bool) -> str:
+    """Display name, e.g. ``ins_np+unc``."""
+    return f"{method}+unc" if uncertainty and method in ("ins", "ins_np", "exact") else method
+
+
+@dataclass
+class PipelineConfig:
+    """Pipeline settings (plain primitives; see ``conf/online/``).
+
+    method: one of :data:`METHODS`. uncertainty: uncertainty-guided selection (incremental
+    methods only). theta: uncertainty threshold. surround_pixel_margin / surround_depth_margin:
+    enlargement of the frustum in which uncertain voxels are added (image fraction / metres).
+    refresh_every: full refresh period in frames (0 = never). use_refresh_outputs: whether a
+    refresh's full outputs replace the frame's outputs. block_size: edge of the ``blocks``
+    method's blocks in voxels. force_majority: instance-majority semantic labels.
+    drift_every: measure the error against a full forward every k processed frames
+    (0 = only around refreshes). drift_around_refresh: measure just before and just after
+    each refresh. keep_features: keep each voxel's latest last-layer features / logits
+    (needed for drift; on automatically when drift is measured).
+    """
+
+    method: str = "ins_np"
+    uncertainty: bool = True
+    theta: float = 0.4
+    surround_pixel_margin: float = 0.25
+    surround_depth_margin: float = 0.5
+    refresh_every: int = 100
+    use_refresh_outputs: bool = False
+    block_size: int = 16
+    force_majority: bool = True
+    drift_every: int = 0
+    drift_around_refresh: bool = True
+    keep_features: bool = False
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if not 0.0 <= self.theta <= 1.0:
+            raise ValueError(f"theta must lie in [0, 1], got {self.theta}")
+        if self.refresh_every < 0 or self.drift_every < 0:
+            raise ValueError("refresh_every and drift_every must be >= 0")
+        if self.block_size < 1:
+            raise ValueError(f"block_size must be >= 1, got {self.block_size}")
+
+    @property
+    def incremental(self) -> bool:
+        return self.method in ("ins", "ins_np", "exact")
+
+    @property
+    def label(self) -> str:
+        return method_label(self.method, self.uncertainty)
+
+
+@dataclass
+class FrameRecord:
+    """What one processed frame did (all counts are voxels)."""
+
+    index: int
+    timings: dict[str, float] = field(default_factory=dict)
+    num_voxels: int = 0
+    num_changed: int = 0
+    num_new: int = 0
+    num_input: int = 0
+    num_added: int = 0
+    num_dropped: int = 0
+    num_updated: int = 0
+    num_instances: int = 0
+    refreshed: bool = False
+    drift: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    @property
+    def total_time(self) -> float:
+        return float(sum(self.timings.values()))
+
+
+@dataclass
+class ScenePrediction:
+    """Predictions for the ``N`` voxels of the current scene (row order of the VoxelScene).
+
+    grid int32 ``[N, 3]``; semantic int64 ``[N]`` (0..C-1; voxels never predicted get
+    ``fill_label`` and are counted in ``num_unpredicted``); instance int64 ``[N]`` (0 = none);
+    instance_ids / instance_labels int64 ``[K]``, instance_scores float64 ``[K]``;
+    gt_semantic / gt_instance int64 ``[N]``.
+    """
+
+    grid: np.ndarray
+    semantic: np.ndarray
+    instance: np.ndarray
+    instance_ids: np.ndarray
+    instance_labels: np.ndarray
+    instance_scores: np.ndarray
+    gt_semantic: np.ndarray
+    gt_instance: np.ndarray
+    num_unpredicted: int = 0
+
+    def instance_masks(self) -> np.ndarray:
+        """bool ``[K, N]`` mask of each predicted instance."""
+        return self.instance[None, :] == self.instance_ids[:, None]
+
+
+class _Timer:
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.times: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - t0
+
+
+def _touched_blocks(frame_blocks: np.ndarray, resolution: int, block_size: int) -> np.ndarray:
+    """``block_size`` blocks (int64 ``[B, 3]``, unique) overlapped by TSDF blocks ``[T, 3]``."""
+    lo = np.floor_divide(frame_blocks.astype(np.int64) * resolution, block_size)
+    hi = np.floor_divide((frame_blocks.astype(np.int64) + 1) * resolution - 1, block_size)
+    out = [lo]
+    span = int((hi - lo).max(initial=0))
+    for dx in range(span + 1):
+        for dy in range(span + 1):
+            for dz in range(span + 1):
+                if dx or dy or dz:
+                    out.append(np.minimum(lo + np.array([dx, dy, dz]), hi))
+    return np.unique(np.concatenate(out), axis=0)
+
+
+class OnlinePipeline:
+    """Online semantic + instance segmentation of a growing reconstruction.
+
+    Args:
+        config: :class:`PipelineConfig`.
+        network: :class:`IncrementalNetwork` for ``ins`` / ``ins_np`` / ``exact``, else
+            :class:`PlainNetwork`.
+        reconstruction: TSDF settings (voxel size, change thresholds ...).
+        labeler: ground-truth label transfer for new voxels (see
+            :class:`insconv.data.reconstruct.MeshLabeler`), or None.
+        clusterer, instance_fusion, semantic_fusion: the stages (defaults: paper settings).
+        reference: plain network with the same weights for drift measurement (defaults to
+            ``network`` for plain methods, ``network.reference`` for incremental ones).
+        feature_names: network input features (see :mod:`insconv.online.voxels`).
+    """
+
+    def __init__(
+        self,
+        config: PipelineConfig,
+        network: IncrementalNetwork | PlainNetwork,
+        reconstruction: ReconstructionConfig | None = None,
+        labeler=None,
+        clusterer: InstanceClusterer | None = None,
+        instance_fusion: InstanceFusion | None = None,
+        semantic_fusion: SemanticFusion | None = None,
+        reference: PlainNetwork | None = None,
+        feature_names: tuple[str, ...] = ("color",),
+    ) -> None:
+        self.config = config
+        if config.incremental != bool(getattr(network, "incremental", False)):
+            want = "an IncrementalNetwork" if config.incremental else "a PlainNetwork"
+            raise ValueError(f"method {config.method!r} needs {want}, got {type(network).__name__}")
+        self.network = network
+        if reference is None:
+            reference = network.reference if config.incremental else network
+        self.reference = reference
+        self.recon_config = reconstruction or ReconstructionConfig()
+        self.labeler = labeler
+        self.clusterer = clusterer or InstanceClusterer()
+        self.instance_fusion = instance_fusion or InstanceFusion()
+        self.semantic_fusion = semantic_fusion or SemanticFusion()
+        if config.method in ("full", "blocks"):  # labels are replaced, never accumulated
+            self.semantic_fusion.mode = "latest"
+        self.feature_names = tuple(feature_names)
+        want = network.in_channels
+        if want is not None and feature_channels(self.feature_names) != want:
+            raise ValueError(
+                f"input features {list(self.feature_names)} give {feature_channels(self.feature_names)} "
+                f"channels but the network expects {want}"
+            )
+        self.measure_drift = self.reference is not None and config.method != "full" and (
+            config.drift_every > 0 or (config.incremental and config.refresh_every > 0 and config.drift_around_refresh)
+        )
+        self.keep_features = config.keep_features or self.measure_drift
+        self.device = network.device
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Start a new sequence."""
+        self.recon = TSDFReconstructor(self.recon_config, self.labeler)
+        self.scene = VoxelScene(self.recon_config.voxel_size, self.feature_names)
+        self.instance_fusion.reset()
+        self.semantic_fusion.reset()
+        self._unc = GrowArray(np.float32, fill=np.nan)
+        self._feat: GrowArray | None = None
+        self._logit: GrowArray | None = None
+        self._block_keys = GrowArray(np.int64)
+        self.frames = 0  # processed frames with a non-empty reconstruction
+        self._started = False
+        self._after_refresh = False
+
+    def _store(self, rows: Tensor, out: SegmentationOutput) -> None:
+        n, r = len(self.scene), rows.numpy()
+        self._unc.resize(n)
+        self._unc.buf[r] = torch.sigmoid(out.uncertainty).numpy()
+        if self.keep_features:
+            if self._feat is None:
+                self._feat = GrowArray(np.float32, (out.features.shape[1],))
+                self._logit = GrowArray(np.float32, (out.logits.shape[1],))
+            for g, v in ((self._feat, out.features), (self._logit, out.logits)):
+                g.resize(n)
+                g.buf[r] = v.numpy()
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        """float32 ``[N]`` stored uncertainty probability per voxel (NaN = never predicted)."""
+        self._unc.resize(len(self.scene))
+        return self._unc.view
+
+    def nbytes(self) -> int:
+        """Bytes of per-voxel state: scene, stored outputs and the incremental network's caches
+        (the fusion states and the TSDF are not counted)."""
+        extra = sum(g.buf.nbytes for g in (self._unc, self._feat, self._logit, self._block_keys) if g is not None)
+        net = self.network.nbytes() if self.config.incremental else 0
+        return self.scene.nbytes() + extra + net
+
+    # --------------------------------------------------------------- one frame
+    def process(self, depth: np.ndarray, color: np.ndarray, intrinsic: np.ndarray, pose: np.ndarray,
+                index: int, where: str | None = None) -> FrameRecord:
+        """Process one frame (depth float32 ``[H, W]`` m, color uint8 ``[H, W, 3]``,
+        intrinsic ``[3, 3]``, pose ``[4, 4]`` camera-to-world) and return its record.
+
+        Raises ``ValueError`` (naming ``where``) for a frame without valid depth or with an
+        invalid pose; the pipeline state is unchanged then.
+        """
+        where = where or f"frame {index}"
+        check_frame_input(depth, pose, self.recon_config, where)
+        cfg = self.config
+        rec = FrameRecord(index)
+        timer = _Timer(self.device)
+        with timer("tsdf"):
+            cs = self.recon.integrate(depth, color, intrinsic, pose, where=where)
+            rows, is_new = self.scene.apply(cs.grid, cs.colors, cs.tsdf, cs.semantic, cs.instance)
+            if cfg.method == "blocks" and len(cs.grid):
+                self._block_keys.extend(self._block_key(cs.grid[is_new.numpy()]))
+        n = len(self.scene)
+        rec.num_voxels, rec.num_changed, rec.num_new = n, int(rows.numel()), int(is_new.sum())
+        if n == 0:
+            rec.timings = timer.times
+            return rec
+        self.frames += 1
+        h, w = depth.shape
+
+        refresh = (
+            cfg.incremental and self._started and cfg.refresh_every > 0
+            and self.frames % cfg.refresh_every == 0
+        )
+        full_out = pre_refresh = None
+        first = cfg.incremental and not self._started
+        if first or (refresh and cfg.use_refresh_outputs):
+            with timer("refresh" if self._started else "network"):
+                full_out = self.network.reset(self.scene.coords(), self.scene.features())
+            out_rows, out = self._rows_of(full_out)
+            rec.num_input = n
+            if self._started:
+                rec.refreshed = True
+            self._started = True
+        else:
+            with timer("selection"):
+                in_rows, coords, feats, sel = self._select(rows, cs.blocks, intrinsic, pose, w, h)
+            rec.num_input = int(in_rows.numel())
+            if sel is not None:
+                rec.num_added, rec.num_dropped = sel.num_added, sel.num_dropped
+            with timer("network"):
+                out_rows, out = self._infer(in_rows, coords, feats)
+            if refresh:
+                if self.measure_drift:  # the network's own estimate just before the refresh
+                    pre_refresh = self.network.estimate()
+                with timer("refresh"):
+                    full_out = self.network.reset(self.scene.coords(), self.scene.features())
+                rec.refreshed = True
+        rec.num_updated = int(out_rows.numel())
+        if out_rows.numel():
+            self._store(out_rows, out)
+        if self.measure_drift and self.frames > 1 and self._feat is not None:
+            before = rec.refreshed and not cfg.use_refresh_outputs
+            self._measure(rec, out_rows, full_out if before else None, pre_refresh)
+        self._after_refresh = rec.refreshed
+        if out_rows.numel() == 0:
+            rec.timings = timer.times
+            return rec
+
+        keys = self.scene.keys(out_rows)
+        probs = torch.softmax(out.logits, dim=1)
+        pred = probs.argmax(dim=1)
+        with timer("clustering"):
+            clusters = self.clusterer(self.scene.coords(out_rows), probs, out.embedding)
+        with timer("fusion"):
+            if cfg.method == "full":
+                self.instance_fusion.reset()
+            self.instance_fusion.update(keys, clusters.instance_ids, clusters.means, pred)
+        with timer("semantic"):
+            obs = probs
+            if cfg.force_majority and cfg.method != "blocks":
+                forced = self.instance_fusion.force_majority_labels(keys, pred)
+                differ = forced != pred
+                if bool(differ.any()):
+                    obs = probs.clone()
+                    obs[differ] = torch.nn.functional.one_hot(forced[differ], probs.shape[1]).to(probs.dtype)
+            self.semantic_fusion.update(keys, obs)
+        rec.num_instances = len(self.instance_fusion)
+        rec.timings = timer.times
+        return rec
+
+    # ---------------------------------------------------------------- methods
+    def _block_key(self, grid: np.ndarray) -> np.ndarray:
+        b = np.floor_divide(grid.astype(np.int64), self.config.block_size) + (1 << 20)
+        return (b[:, 0] << 42) | (b[:, 1] << 21) | b[:, 2]
+
+    def _select(self, changed: Tensor, frame_blocks: np.ndarray, intrinsic, pose, w: int, h: int):
+        """Network input ``(rows [M], coords [M, 4], feats [M, C], Selection | None)``."""
+        cfg, scene, rc = self.config, self.scene, self.recon_config
+        n = len(scene)
+        sel = None
+        if cfg.method == "full":
+            rows = torch.arange(n)
+        elif cfg.method == "frustum":
+            inside = frustum_mask(scene.centres, intrinsic, pose, w, h, rc.depth_min, rc.depth_max)
+            inside[changed] = True
+            rows = torch.nonzero(inside).squeeze(1)
+        elif cfg.method == "blocks":
+            touched = _touched_blocks(frame_blocks, rc.block_resolution, cfg.block_size)
+            b = touched + (1 << 20)
+            tkeys = (b[:, 0] << 42) | (b[:, 1] << 21) | b[:, 2]
+            rows = torch.from_numpy(np.flatnonzero(np.isin(self._block_keys.view, tkeys)))
+            if changed.numel():
+                rows = torch.unique(torch.cat([rows, changed]))
+            grid = scene.grid[rows.numpy()].astype(np.int64)
+            blk = np.floor_divide(grid, cfg.block_size)
+            _, batch = np.unique(self._block_key(grid), return_inverse=True)
+            local = grid - blk * cfg.block_size
+            coords = torch.from_numpy(np.concatenate([batch.reshape(-1, 1), local], 1).astype(np.int32))
+            return rows, coords, scene.features(rows), None
+        elif cfg.uncertainty:
+            unc = torch.from_numpy(self.uncertainty)
+            cand = torch.nonzero(unc > cfg.theta).squeeze(1)
+            surround = torch.zeros(n, dtype=torch.bool)
+            if cand.numel():
+                pts = voxel_centres(torch.from_numpy(scene.grid[cand.numpy()]), scene.voxel_size)
+                surround[cand] = frustum_mask(
+                    pts, intrinsic, pose, w, h, rc.depth_min, rc.depth_max,
+                    cfg.surround_pixel_margin, cfg.surround_depth_margin,
+                )
+            sel = select_inputs(changed, unc, surround, cfg.theta)
+            rows = sel.rows
+        else:
+            sel = changed_only(changed, n)
+            rows = sel.rows
+        return rows, scene.coords(rows), scene.features(rows), sel
+
+    def _rows_of(self, out: SegmentationOutput) -> tuple[Tensor, SegmentationOutput]:
+        rows = self.scene.rows_of_coords(out.coords)
+        ok = rows >= 0
+        if not bool(ok.all()):
+            rows, out = rows[ok], take(out, torch.nonzero(ok).squeeze(1))
+        return rows, out
+
+    def _infer(self, rows: Tensor, coords: Tensor, feats: Tensor) -> tuple[Tensor, SegmentationOutput]:
+        """Run the network; ``(updated rows [U], outputs at them)``."""
+        if rows.numel() == 0:
+            return rows, None
+        if self.config.incremental:
+            return self._rows_of(self.network.step(coords, feats))
+        out, order = self.network.forward(coords, feats)
+        return rows[order], out
+
+    # ------------------------------------------------------------------ drift
+    def _measure(self, rec: FrameRecord, updated: Tensor, refresh_out: SegmentationOutput | None,
+                 estimate: SegmentationOutput | None = None) -> None:
+        """Error against a full forward of the scene (the refresh's, when given) of the stored
+        outputs (``all`` voxels, ``updated`` ones) and of the incremental network's own
+        estimate at every site (``network``; ``estimate`` or queried now)."""
+        cfg = self.config
+        periodic = cfg.drift_every > 0 and self.frames % cfg.drift_every == 0
+        after = cfg.drift_around_refresh and self._after_refresh
+        if refresh_out is None and not (periodic or after):
+            return
+        if refresh_out is not None:
+            rows, full = self._rows_of(refresh_out)
+        else:
+            full, order = self.reference.forward(self.scene.coords(), self.scene.features())
+            rows = torch.arange(len(self.scene))[order]
+        for g in (self._feat, self._logit):
+            g.resize(len(self.scene))
+        inc_f = torch.from_numpy(self._feat.view[rows.numpy()])
+        inc_l = torch.from_numpy(self._logit.view[rows.numpy()])
+        err_all = approx_error(inc_f, full.features, inc_l, full.logits)
+        pos = torch.full((len(self.scene),), -1, dtype=torch.int64)
+        pos[rows] = torch.arange(rows.numel())
+        upd = pos[updated]
+        upd = upd[upd >= 0]
+        err_upd = approx_error(inc_f[upd], full.features[upd], inc_l[upd], full.logits[upd])
+        tag = "before_refresh" if refresh_out is not None else ("after_refresh" if after else "periodic")
+        rec.drift[tag] = {"all": err_all, "updated": err_upd}
+        if estimate is None and self.config.incremental:
+            estimate = self.network.estimate()
+        if estimate is not None:
+            erows, est = self._rows_of(estimate)
+            epos = pos[erows]
+            ok = epos >= 0
+            e = take(est, torch.nonzero(ok).squeeze(1))
+            j = epos[ok]
+            rec.drift[tag]["network"] = approx_error(e.features, full.features[j], e.logits, full.logits[j])
+
+    # ------------------------------------------------------------- predictions
+    def predictions(self, fill_label: int = 0) -> ScenePrediction:
+        """Current semantic + instance predictions of every voxel of the scene."""
+        keys = self.scene.keys()
+        sem = self.semantic_fusion.labels(keys)
+        if self.config.force_majority and self.config.method != "blocks":
+            sem = self.instance_fusion.force_majority_labels(keys, sem)
+        unknown = sem == IGNORE_LABEL
+        sem = torch.where(unknown, torch.full_like(sem, fill_label), sem)
+        inst = self.instance_fusion.instance_of(keys)
+        g = self.instance_fusion.instances()
+        ids, labels = g.ids, g.labels
+        scores = torch.zeros(ids.numel(), dtype=torch.float64)
+        if ids.numel():
+            probs = self.semantic_fusion.probs(keys)
+            slot = torch.full((int(ids.max()) + 1,), -1, dtype=torch.int64)
+            slot[ids] = torch.arange(ids.numel())
+            own = inst > 0
+            j = slot[inst[own]]
+            lab = labels[j].clamp(min=0)
+            p = probs[own].gather(1, lab[:, None]).squeeze(1).double()
+            s = torch.zeros(ids.numel(), dtype=torch.float64).index_add_(0, j, p)
+            cnt = torch.bincount(j, minlength=ids.numel()).clamp(min=1)
+            scores = s / cnt
+        keep = labels != IGNORE_LABEL
+        return ScenePrediction(
+            grid=self.scene.grid.copy(),
+            semantic=sem.numpy(),
+            instance=inst.numpy(),
+            instance_ids=ids[keep].numpy(),
+            instance_labels=labels[keep].numpy(),
+            instance_scores=scores[keep].numpy(),
+            gt_semantic=self.scene.gt_semantic.copy(),
+            gt_instance=self.scene.gt_instance.copy(),
+            num_unpredicted=int(unknown.sum()),
+        )
+
+
+def check_frame_input(depth: np.ndarray, pose: np.ndarray, config: ReconstructionConfig, where: str) -> None:
+    """Raise ``ValueError`` naming ``where`` for a non-finite pose or a frame without valid depth."""
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != (4, 4) or not np.isfinite(p).all():
+        raise ValueError(f"{where}: pose is not a finite 4x4 matrix")
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"{where}: depth must be [H, W], got {list(d.shape)}")
+    valid = np.isfinite(d) & (d >= config.depth_min) & (d <= config.depth_max)
+    if not bool(valid.any()):
+        raise ValueError(f"{where}: no valid depth in [{config.depth_min}, {config.depth_max}] m")

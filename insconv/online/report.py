@@ -1,0 +1,241 @@
+"""Files written by online runs: json summary, markdown tables, PNG plots, coloured PLYs."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from insconv.data.labels import colorize
+from insconv.online.pipeline import ScenePrediction
+
+TABLE3_STAGES = (("network", "Network"), ("clustering", "Clust."), ("fusion", "Fusion"), ("semantic", "Sem."))
+
+
+def fmt(v: Any, digits: int = 1) -> str:
+    """A table cell: numbers rounded, None / NaN as '-'."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    if isinstance(v, float | np.floating):
+        return f"{float(v):.{digits}f}"
+    return str(v)
+
+
+def md_table(headers: Sequence[str], rows: Iterable[Sequence[Any]], digits: int = 1) -> str:
+    """A GitHub markdown table."""
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join(" --- " for _ in headers) + "|"]
+    for r in rows:
+        lines.append("| " + " | ".join(fmt(v, digits) for v in r) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def instance_colors(ids: np.ndarray) -> np.ndarray:
+    """Stable pseudo-random RGB uint8 ``[N, 3]`` per instance id ``[N]``; id 0 is grey."""
+    ids = np.asarray(ids, dtype=np.int64)
+    h = (ids * 2654435761) & 0xFFFFFFFF
+    rgb = np.stack([(h >> 16) & 255, (h >> 8) & 255, h & 255], axis=1)
+    rgb = 64 + (rgb * 191) // 255
+    rgb[ids <= 0] = 160
+    return rgb.astype(np.uint8)
+
+
+def write_prediction_plys(pred: ScenePrediction, voxel_size: float, out_dir: Path, name: str) -> list[Path]:
+    """``<name>_semantic.ply`` and ``<name>_instance.ply``: voxel centres coloured by the
+    predicted class (ScanNet palette) and by instance; vertex properties ``label`` and
+    ``instance`` carry the raw predictions."""
+    from insconv.data.scannet import write_ply
+
+    xyz = pred.grid.astype(np.float32) * np.float32(voxel_size)
+    out = []
+    for kind, rgb in (("semantic", colorize(pred.semantic)), ("instance", instance_colors(pred.instance))):
+        path = Path(out_dir) / f"{name}_{kind}.ply"
+        write_ply(path, {
+            "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+            "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2],
+            "label": pred.semantic.astype(np.int32), "instance": pred.instance.astype(np.int32),
+        }, comments=[f"insconv online prediction ({kind})"])  # fmt: skip
+        out.append(path)
+    return out
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, float | np.floating):
+        f = float(x)
+        return None if math.isnan(f) or math.isinf(f) else f
+    return x
+
+
+def write_json(path: Path, data: Any) -> Path:
+    """JSON with NaN / inf as null."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_jsonable(data), indent=2))
+    return path
+
+
+def timing_rows(timings: Mapping[str, Mapping[str, Any]]) -> list[list[Any]]:
+    """Table-3 rows ``[method, network, clust., fusion, sem., tsdf, selection, refresh, total, FPS,
+    points]`` from ``{method: timing_summary}``."""
+    rows = []
+    for label, t in timings.items():
+        if not t.get("frames"):
+            continue
+        s = t["stages_ms"]
+        rows.append([label, s["network"], s["clustering"], s["fusion"], s["semantic"], s["tsdf"],
+                     s["selection"], s["refresh"], t["segmentation_ms"], t["segmentation_fps"],
+                     t["network_fps"], t["points"]])  # fmt: skip
+    return rows
+
+
+TIMING_HEADERS = ["method", "Network (ms)", "Clust. (ms)", "Fusion (ms)", "Sem. (ms)", "TSDF (ms)",
+                  "Select (ms)", "Refresh (ms)", "Seg. total (ms)", "FPS (sem+inst)", "FPS (network)",
+                  "points/frame"]  # fmt: skip
+
+
+def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequence[str], path: Path,
+                title: str = "") -> Path:
+    """One panel per metric of ``{method: [{frame, <metric>...}]}`` against frames integrated."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.5 * len(metrics), 3.4), squeeze=False)
+    for ax, m in zip(axes[0], metrics):
+        for label, pts in series.items():
+            xs = [p["frame"] + 1 for p in pts if p.get(m) is not None]
+            ys = [p[m] for p in pts if p.get(m) is not None]
+            if xs:
+                ax.plot(xs, ys, marker="o", ms=2.5, label=label)
+        ax.set_xlabel("frames integrated")
+        ax.set_ylabel(m)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_timing_bars(timings: Mapping[str, Mapping[str, Any]], path: Path, title: str = "") -> Path:
+    """Stacked per-stage mean ms per frame, one bar per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [k for k, t in timings.items() if t.get("frames")]
+    stages = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(labels) + 2), 3.6))
+    bottom = np.zeros(len(labels))
+    for s in stages:
+        vals = np.array([timings[k]["stages_ms"][s] for k in labels])
+        ax.bar(labels, vals, bottom=bottom, label=s)
+        bottom += vals
+    ax.set_ylabel("ms per frame")
+    ax.tick_params(axis="x", rotation=30)
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def metrics_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
+    """``[method, mIoU, mAcc, AP, AP50, AP25, FPS, points/frame, skipped]`` per method run."""
+    rows = []
+    for label, run in runs.items():
+        m, t = run.metrics, run.timing
+        rows.append([label, m.get("miou"), m.get("macc"), m.get("ap"), m.get("ap50"), m.get("ap25"),
+                     t.get("segmentation_fps"), t.get("points"), run.skipped])  # fmt: skip
+    return rows
+
+
+METRIC_HEADERS = ["method", "mIoU", "mAcc", "AP", "AP50", "AP25", "FPS", "points/frame", "skipped frames"]
+
+
+def drift_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
+    """One row per drift measurement: method, scene, frame, kind, MSE (x1e-3) all / updated,
+    KL (x1e-3), changed argmax (%)."""
+    rows = []
+    for label, run in runs.items():
+        for d in run.drift():
+            rows.append([label, d["scene"], d["frame"], d["kind"], 1e3 * d["all"]["mse"],
+                         1e3 * d["updated"]["mse"], 1e3 * d["all"].get("kl", float("nan")),
+                         100 * d["all"].get("changed_argmax", float("nan"))])  # fmt: skip
+    return rows
+
+
+DRIFT_HEADERS = ["method", "scene", "frame", "when", "MSE all (1e-3)", "MSE updated (1e-3)",
+                 "KL all (1e-3)", "argmax changed (%)"]  # fmt: skip
+
+
+def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str, Any] | None = None,
+                     title: str = "Online segmentation") -> dict[str, Any]:
+    """Write ``metrics.json``, ``report.md``, ``curves.png`` and ``timing.png`` for method runs
+    (``{label: MethodRun}``); returns the json content."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = {"methods": {k: r.summary() for k, r in runs.items()}, "config": config or {}}
+    write_json(out_dir / "metrics.json", summary)
+    timings = {k: r.timing for k, r in runs.items()}
+    curves = {k: r.curve() for k, r in runs.items()}
+    have_curves = any(curves.values())
+    if have_curves:
+        plot_curves(curves, ["miou", "ap50"], out_dir / "curves.png", title)
+    if any(t.get("frames") for t in timings.values()):
+        plot_timing_bars(timings, out_dir / "timing.png", title)
+
+    md = [f"# {title}\n"]
+    first = next(iter(runs.values()), None)
+    if first is not None:
+        scenes = [r.name for r in first.results]
+        md.append(f"Scenes ({len(scenes)}): {', '.join(scenes)}.\n")
+    md.append("## Final scene\n")
+    md.append(md_table(METRIC_HEADERS, metrics_rows(runs)))
+    md.append("\n## Per-class IoU (%)\n")
+    names = list(first.metrics.get("iou", {})) if first is not None else []
+    md.append(md_table(["class", *runs], [[n, *(r.metrics["iou"].get(n) for r in runs.values())] for n in names]))
+    md.append("\n## Stage timings per frame (paper Table 3)\n")
+    md.append(md_table(TIMING_HEADERS, timing_rows(timings)))
+    if any(r.drift() for r in runs.values()):
+        md.append("\n## Error against a full forward (drift; refresh resets it)\n")
+        md.append(md_table(DRIFT_HEADERS, drift_rows(runs), digits=3))
+    skipped = [(k, s.name, f["frame"], f["reason"]) for k, r in runs.items() for s in r.results for f in s.skipped]
+    md.append(f"\n## Skipped frames: {len(skipped)}\n")
+    if skipped:
+        md.append(md_table(["method", "scene", "frame", "reason"], skipped))
+    mem = [(k, s.name, s.memory[-1][1], s.memory[-1][2] / max(s.memory[-1][1], 1), s.memory[-1][3] / 2**20)
+           for k, r in runs.items() for s in r.results if s.memory]  # fmt: skip
+    if mem:
+        md.append("\n## State memory at the end\n")
+        md.append(md_table(["method", "scene", "voxels", "state bytes / voxel", "process RSS (MiB)"], mem))
+    if have_curves:
+        md.append("\n![mIoU / AP50 vs frames](curves.png)\n")
+    md.append("\n![stage timings](timing.png)\n")
+    (out_dir / "report.md").write_text("\n".join(md))
+    return summary

@@ -1,0 +1,448 @@
+"""Run the online pipeline over RGB-D sequences and evaluate it (no Hydra, no Lightning).
+
+:func:`run_sequence` feeds one sequence frame by frame through an
+:class:`~insconv.online.pipeline.OnlinePipeline`: a frame that cannot be read (missing or
+corrupt file, non-finite pose) or has no valid depth is skipped with a
+:class:`SkippedFrameWarning` naming it and counted. Per-frame metrics (every ``eval_every``
+frames), drift around refreshes, stage timings, input sizes and state memory are recorded;
+the final scene is evaluated at the end. :class:`SceneEvaluator` accumulates scenes for
+data-set level numbers (mIoU / mAcc / per-class IoU from one confusion matrix, ScanNet AP).
+
+Sequences come from a ScanNet v2 layout root (real ScanNet or our synthetic rooms written in
+that layout) via :func:`dataset_sequences`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
+from insconv.data.scene import FrameSequence
+from insconv.metrics.instance_ap import InstanceAPEvaluator
+from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
+from insconv.online.pipeline import (
+    STAGES,
+    FrameRecord,
+    OnlinePipeline,
+    ScenePrediction,
+    check_frame_input,
+)
+
+
+class SkippedFrameWarning(UserWarning):
+    """A frame was skipped (unreadable, non-finite pose, no valid depth)."""
+
+
+@dataclass
+class SequenceInput:
+    """One sequence to run: frames, optional ground-truth label transfer, optional mesh.
+
+    labeler: points float32 [N,3] -> (semantic [N], instance [N], distance [N]) (see
+    :class:`insconv.data.reconstruct.MeshLabeler`). mesh_vertices: float32 [V,3], needed for
+    the ScanNet submission export (labels are transferred from voxels to vertices).
+    """
+
+    name: str
+    frames: FrameSequence
+    labeler: Callable | None = None
+    mesh_vertices: np.ndarray | None = None
+
+
+def dataset_sequences(
+    root: str | Path,
+    split: str | None = "val",
+    scenes: Sequence[str] | None = None,
+    frame_step: int = 1,
+    max_frames: int | None = None,
+    label_tolerance: float = 0.1,
+    labels: bool = True,
+) -> Iterator[SequenceInput]:
+    """Sequences of a ScanNet v2 layout root (``scans/<scene>/{color,depth,pose,intrinsic}``).
+
+    Args:
+        root: data set folder; split: split file to read (``None``: every scan found).
+        scenes: restrict to these scene names (in this order).
+        frame_step, max_frames: frame subsampling (see :class:`insconv.data.scannet.ScanNetFrames`).
+        label_tolerance: maximum voxel-to-mesh distance (m) for ground-truth label transfer.
+        labels: read the labelled mesh (False for unlabelled test scans).
+
+    Raises ``ValueError`` (naming the folder) for a missing root, split file or scan folder.
+    """
+    from insconv.data.scannet import ScanNetDataset
+
+    ds = ScanNetDataset(root, split=split)
+    names = list(scenes) if scenes else list(ds)
+    if not names:
+        raise ValueError(f"{root}: no scenes in split {split!r}")
+    for name in names:
+        frames = ds.frames(name, frame_step=frame_step, max_frames=max_frames)
+        labeler = vertices = None
+        if labels:
+            mesh = ds.mesh(name)
+            labeler = mesh.labeler(label_tolerance)
+            vertices = mesh.vertices
+        yield SequenceInput(name, frames, labeler, vertices)
+
+
+# ---------------------------------------------------------------------------------- metrics
+def _nan_to_none(x: float) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
+
+
+class SceneEvaluator:
+    """Semantic and instance metrics over one or more predicted scenes.
+
+    Args:
+        num_classes: semantic classes (ScanNet-20).
+        min_region_size: smallest evaluated instance, in voxels (ScanNet uses 100 mesh
+            vertices; voxels at 5 cm are much coarser).
+        class_names: names by class id.
+    """
+
+    def __init__(self, num_classes: int = NUM_CLASSES, min_region_size: int = 10,
+                 class_names: Sequence[str] = SCANNET20_CLASSES) -> None:
+        self.num_classes = num_classes
+        self.class_names = list(class_names)
+        self.confmat = torch.zeros(num_classes, num_classes, dtype=torch.int64)
+        self.ap = InstanceAPEvaluator(
+            thing_classes=THING_CLASSES, min_region_size=min_region_size, class_names=self.class_names
+        )
+
+    def add(self, pred: ScenePrediction) -> None:
+        """Add one scene's predictions (``pred.semantic`` / ``pred.instance`` over its voxels)."""
+        self.confmat += confusion_matrix(
+            torch.from_numpy(pred.semantic), torch.from_numpy(pred.gt_semantic), self.num_classes
+        )
+        masks = pred.instance_masks()
+        self.ap.add_scene(pred.gt_semantic, pred.gt_instance, masks, pred.instance_labels, pred.instance_scores)
+
+    def compute(self) -> dict[str, Any]:
+        """``miou``, ``macc``, ``oacc``, ``ap``, ``ap50``, ``ap25`` (percent, None when
+        undefined), ``iou`` / ``acc`` / ``ap_per_class``: {class name: percent or None}."""
+        s = scores_from_confusion(self.confmat)
+        a = self.ap.compute()
+        pct = lambda v: _nan_to_none(100.0 * float(v))  # noqa: E731
+        return {
+            "miou": pct(s["miou"]),
+            "macc": pct(s["macc"]),
+            "oacc": pct(s["oacc"]),
+            "ap": pct(a["ap"]),
+            "ap50": pct(a["ap50"]),
+            "ap25": pct(a["ap25"]),
+            "iou": {n: pct(v) for n, v in zip(self.class_names, s["iou"].tolist())},
+            "acc": {n: pct(v) for n, v in zip(self.class_names, s["acc"].tolist())},
+            "ap_per_class": {v["name"]: {k: pct(v[k]) for k in ("ap", "ap50", "ap25")}
+                             for v in a["per_class"].values()},
+        }
+
+
+def evaluate_prediction(pred: ScenePrediction, min_region_size: int = 10) -> dict[str, Any]:
+    """Metrics of one scene (see :meth:`SceneEvaluator.compute`)."""
+    ev = SceneEvaluator(min_region_size=min_region_size)
+    ev.add(pred)
+    return ev.compute()
+
+
+# ----------------------------------------------------------------------------------- running
+@dataclass
+class RunSettings:
+    """How a sequence is run and recorded.
+
+    eval_every: per-frame metrics every k processed frames (0 = final scene only).
+    save_every: write per-frame predictions every k processed frames (0 = never) under
+    ``out_dir/frames/<scene>/``. max_frames: stop after this many frames. progress: tqdm bar.
+    min_region_size: smallest evaluated instance (voxels).
+    """
+
+    eval_every: int = 0
+    save_every: int = 0
+    max_frames: int | None = None
+    progress: bool = True
+    min_region_size: int = 10
+    out_dir: Path | None = None
+
+
+@dataclass
+class SequenceResult:
+    """Everything recorded for one sequence."""
+
+    name: str
+    method: str
+    frames_total: int
+    records: list[FrameRecord] = field(default_factory=list)
+    skipped: list[dict[str, Any]] = field(default_factory=list)
+    curve: list[dict[str, Any]] = field(default_factory=list)  # per-frame metrics
+    memory: list[tuple[int, int, int, int]] = field(default_factory=list)  # frame, voxels, state bytes, RSS
+    final: dict[str, Any] = field(default_factory=dict)
+    prediction: ScenePrediction | None = None
+    wall_seconds: float = 0.0
+
+    def timing(self) -> dict[str, Any]:
+        """Mean stage times (ms), FPS and input sizes over the processed frames."""
+        return timing_summary(self.records)
+
+    def drift(self) -> list[dict[str, Any]]:
+        """Error vs a full forward, per measured frame: ``{frame, kind, all, updated}``."""
+        out = []
+        for r in self.records:
+            for kind, err in r.drift.items():
+                out.append({"frame": r.index, "kind": kind, **err})
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary (no per-voxel arrays)."""
+        return {
+            "scene": self.name,
+            "method": self.method,
+            "frames": self.frames_total,
+            "processed": len(self.records),
+            "skipped": len(self.skipped),
+            "skipped_frames": self.skipped,
+            "final": self.final,
+            "timing": self.timing(),
+            "curve": self.curve,
+            "drift": self.drift(),
+            "memory": [{"frame": f, "voxels": v, "bytes": b, "rss": r} for f, v, b, r in self.memory],
+            "wall_seconds": self.wall_seconds,
+            "unpredicted_voxels": 0 if self.prediction is None else self.prediction.num_unpredicted,
+        }
+
+
+def timing_summary(records: Sequence[FrameRecord]) -> dict[str, Any]:
+    """Per-stage mean ms, ``total_ms``, ``network_ms`` (network + refresh), ``fps`` (joint
+    semantic + instance), ``network_fps``, mean ``points`` (network input voxels) per frame."""
+    recs = [r for r in records if r.timings]
+    if not recs:
+        return {"frames": 0}
+    ms = {s: 1000.0 * float(np.mean([r.timings.get(s, 0.0) for r in recs])) for s in STAGES}
+    total = 1000.0 * float(np.mean([r.total_time for r in recs]))
+    net = ms["network"] + ms["refresh"]
+    return {
+        "frames": len(recs),
+        "stages_ms": ms,
+        "total_ms": total,
+        "network_ms": net,
+        "segmentation_ms": total - ms["tsdf"],
+        "fps": 1000.0 / total if total > 0 else None,
+        "segmentation_fps": 1000.0 / (total - ms["tsdf"]) if total - ms["tsdf"] > 0 else None,
+        "network_fps": 1000.0 / net if net > 0 else None,
+        "points": float(np.mean([r.num_input for r in recs])),
+        "updated": float(np.mean([r.num_updated for r in recs])),
+        "changed": float(np.mean([r.num_changed for r in recs])),
+        "refreshes": int(sum(r.refreshed for r in recs)),
+    }
+
+
+def rss_bytes() -> int:
+    """Resident set size of this process (0 where /proc is unavailable)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _read_frame(seq: FrameSequence, i: int, pipeline: OnlinePipeline, where: str):
+    pose = seq.pose(i)
+    fr = seq.frame(i)
+    check_frame_input(fr.depth, pose, pipeline.recon_config, where)
+    return pose, fr
+
+
+def save_frame_prediction(path: Path, pred: ScenePrediction, frame: int) -> None:
+    """Per-frame prediction file: grid, semantic, instance (npz)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, frame=frame, grid=pred.grid, semantic=pred.semantic, instance=pred.instance)
+
+
+def run_sequence(pipeline: OnlinePipeline, seq: SequenceInput, settings: RunSettings | None = None,
+                 position: int = 0) -> SequenceResult:
+    """Run ``pipeline`` over every frame of ``seq`` and evaluate the final scene."""
+    st = settings or RunSettings()
+    pipeline.labeler = seq.labeler
+    pipeline.reset()
+    frames = seq.frames
+    n = len(frames) if st.max_frames is None else min(len(frames), st.max_frames)
+    res = SequenceResult(seq.name, pipeline.config.label, n)
+    it: Any = range(n)
+    bar = None
+    if st.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(it, desc=f"{pipeline.config.label} {seq.name}", unit="frame", position=position, leave=False)
+        it = bar
+    t0 = time.perf_counter()
+    for i in it:
+        where = f"{seq.name} frame {i}"
+        try:
+            pose, fr = _read_frame(frames, i, pipeline, where)
+        except (ValueError, OSError) as e:
+            warnings.warn(f"skipping {where}: {e}", SkippedFrameWarning, stacklevel=2)
+            res.skipped.append({"frame": i, "reason": str(e)})
+            continue
+        rec = pipeline.process(fr.depth, fr.color, frames.intrinsic, pose, i, where)
+        res.records.append(rec)
+        k = pipeline.frames
+        res.memory.append((i, rec.num_voxels, pipeline.nbytes(), rss_bytes()))
+        if k and (st.eval_every and k % st.eval_every == 0 or st.save_every and k % st.save_every == 0):
+            pred = pipeline.predictions()
+            if st.eval_every and k % st.eval_every == 0:
+                m = evaluate_prediction(pred, st.min_region_size)
+                res.curve.append({"frame": i, "processed": k, "voxels": rec.num_voxels,
+                                  **{key: m[key] for key in ("miou", "macc", "ap", "ap50", "ap25")}})
+            if st.save_every and k % st.save_every == 0 and st.out_dir is not None:
+                save_frame_prediction(Path(st.out_dir) / "frames" / seq.name / f"{i:06d}.npz", pred, i)
+        if bar is not None:
+            t = rec.total_time
+            bar.set_postfix(vox=rec.num_voxels, pts=rec.num_input, ms=f"{1000 * t:.0f}")
+    res.wall_seconds = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    if len(pipeline.scene):
+        res.prediction = pipeline.predictions()
+        res.final = evaluate_prediction(res.prediction, st.min_region_size)
+    return res
+
+
+def prediction_on_vertices(pred: ScenePrediction, vertices: np.ndarray, voxel_size: float
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Transfer voxel predictions to mesh vertices ``[V, 3]`` (nearest voxel centre).
+
+    Returns ``(semantic int64 [V], instance int64 [V])``.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(pred.grid) == 0:
+        raise ValueError("prediction has no voxels to transfer to the mesh")
+    tree = cKDTree(pred.grid.astype(np.float64) * voxel_size)
+    _, idx = tree.query(np.asarray(vertices, dtype=np.float64), k=1)
+    return pred.semantic[idx], pred.instance[idx]
+
+
+def export_submission(res: SequenceResult, vertices: np.ndarray, voxel_size: float, out_dir: Path) -> dict[str, str]:
+    """ScanNet benchmark files for one scene: ``semantic/<scene>.txt`` and
+    ``instance/<scene>.txt`` + masks. Returns the written paths."""
+    from insconv.metrics.submission import write_instance_submission, write_semantic_submission
+
+    if res.prediction is None:
+        raise ValueError(f"{res.name}: no prediction to export")
+    pred = res.prediction
+    sem, inst = prediction_on_vertices(pred, vertices, voxel_size)
+    sem_path = write_semantic_submission(Path(out_dir) / "semantic", res.name, sem)
+    masks = inst[None, :] == pred.instance_ids[:, None]
+    keep = masks.any(axis=1)
+    inst_path = write_instance_submission(
+        Path(out_dir) / "instance", res.name, masks[keep], pred.instance_labels[keep], pred.instance_scores[keep]
+    )
+    return {"semantic": str(sem_path), "instance": str(inst_path)}
+
+
+# ------------------------------------------------------------------------- several methods
+def parse_method(label: str) -> tuple[str, bool]:
+    """``"ins_np+unc"`` -> ``("ins_np", True)``; ``"frustum"`` -> ``("frustum", False)``."""
+    from insconv.online.pipeline import METHODS
+
+    base, _, suffix = label.partition("+")
+    if base not in METHODS or suffix not in ("", "unc") or (suffix and base not in ("ins", "ins_np", "exact")):
+        raise ValueError(
+            f"unknown online method {label!r}: use one of {METHODS}, the incremental ones optionally "
+            "with '+unc' (uncertainty-guided selection)"
+        )
+    return base, suffix == "unc"
+
+
+@dataclass
+class MethodRun:
+    """All sequences of one method with data-set level metrics and timings."""
+
+    label: str
+    results: list[SequenceResult]
+    metrics: dict[str, Any]
+    timing: dict[str, Any]
+    skipped: int
+
+    def curve(self) -> list[dict[str, Any]]:
+        """Per-frame metrics averaged over sequences at equal processed-frame counts."""
+        by_k: dict[int, list[dict[str, Any]]] = {}
+        for r in self.results:
+            for p in r.curve:
+                by_k.setdefault(p["processed"], []).append(p)
+        out = []
+        for k in sorted(by_k):
+            pts = by_k[k]
+            row: dict[str, Any] = {"frame": k - 1, "processed": k, "sequences": len(pts)}
+            for m in ("miou", "macc", "ap", "ap50", "ap25"):
+                vals = [p[m] for p in pts if p.get(m) is not None]
+                row[m] = float(np.mean(vals)) if vals else None
+            out.append(row)
+        return out
+
+    def drift(self) -> list[dict[str, Any]]:
+        return [{"scene": r.name, **d} for r in self.results for d in r.drift()]
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "method": self.label,
+            "metrics": self.metrics,
+            "timing": self.timing,
+            "skipped": self.skipped,
+            "curve": self.curve(),
+            "drift": self.drift(),
+            "sequences": [r.summary() for r in self.results],
+        }
+
+
+def run_methods(
+    labels: Sequence[str],
+    make_pipeline: Callable[[str, bool], OnlinePipeline],
+    sequences: Sequence[SequenceInput],
+    settings: RunSettings | None = None,
+    on_result: Callable[[SequenceResult, OnlinePipeline], None] | None = None,
+) -> dict[str, MethodRun]:
+    """Run every method on every sequence.
+
+    Args:
+        labels: method labels (see :func:`parse_method`).
+        make_pipeline: ``(method, uncertainty) -> OnlinePipeline`` (a fresh one per method).
+        sequences: the sequences.
+        settings: run settings shared by all.
+        on_result: called after each sequence (e.g. to write its PLY / submission files).
+    """
+    st = settings or RunSettings()
+    parsed = [(lab, *parse_method(lab)) for lab in labels]
+    runs: dict[str, MethodRun] = {}
+    outer: Any = None
+    if st.progress and len(parsed) * len(sequences) > 1:
+        from tqdm import tqdm
+
+        outer = tqdm(total=len(parsed) * len(sequences), desc="sequences", unit="seq")
+    for label, method, unc in parsed:
+        pipe = make_pipeline(method, unc)
+        ev = SceneEvaluator(min_region_size=st.min_region_size)
+        results = []
+        for seq in sequences:
+            res = run_sequence(pipe, seq, st, position=1 if outer is not None else 0)
+            res.method = label
+            if res.prediction is not None:
+                ev.add(res.prediction)
+            if on_result is not None:
+                on_result(res, pipe)
+            results.append(res)
+            if outer is not None:
+                outer.update(1)
+        records = [r for res in results for r in res.records]
+        runs[label] = MethodRun(label, results, ev.compute(), timing_summary(records),
+                                sum(len(r.skipped) for r in results))
+    if outer is not None:
+        outer.close()
+    return runs

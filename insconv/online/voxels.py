@@ -1,0 +1,209 @@
+"""The growing voxel scene of an online run, fed by per-frame change sets.
+
+Rows are voxels in order of first appearance (row ids never change, so per-voxel state can
+live in plain arrays). A sorted key table maps voxel keys (:func:`insconv.sparse.pack_keys` of
+``(0, x, y, z)``, the keys the fusion modules use) to rows. Storage grows geometrically, so a
+frame costs time proportional to its change set plus an amortised copy, and memory is
+proportional to the number of voxels only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from insconv.online._keys import insert, lookup
+from insconv.sparse.coords import pack_keys
+
+FEATURES = {"color": 3, "tsdf": 1}  # the names of insconv.data.groups.FEATURE_CHANNELS
+
+
+def feature_channels(names: Sequence[str]) -> int:
+    """Number of network input channels of the feature ``names`` (see :func:`make_features`)."""
+    return sum(FEATURES[_check_name(n)] for n in names)
+
+
+def _check_name(name: str) -> str:
+    if name not in FEATURES:
+        raise ValueError(
+            f"input feature {name!r} is not available online (the change sets carry colour and "
+            f"tsdf, no normals); choose from {sorted(FEATURES)}"
+        )
+    return name
+
+
+def make_features(names: Sequence[str], colors: np.ndarray, tsdf: np.ndarray) -> Tensor:
+    """Network input features float32 ``[N, C]`` in the order of ``names``, as in training
+    (:func:`insconv.data.groups.scene_features` without augmentation).
+
+    ``color``: colour uint8 ``[N, 3]`` mapped to ``[-1, 1]``; ``tsdf``: the normalised TSDF
+    value ``[N]`` in ``[-1, 1]``.
+    """
+    cols = []
+    for name in names:
+        if _check_name(name) == "color":
+            cols.append(colors.astype(np.float32) / 127.5 - 1.0)
+        else:
+            cols.append(tsdf.astype(np.float32)[:, None])
+    if not cols:
+        raise ValueError("at least one input feature is needed")
+    return torch.from_numpy(np.ascontiguousarray(np.concatenate(cols, axis=1)))
+
+
+class GrowArray:
+    """A numpy array with amortised O(1) appends along axis 0; rows past ``n`` hold ``fill``."""
+
+    def __init__(self, dtype, tail: tuple[int, ...] = (), fill=0) -> None:
+        self.fill = fill
+        self.buf = np.full((16, *tail), fill, dtype=dtype)
+        self.n = 0
+
+    def reserve(self, n: int) -> None:
+        if n > self.buf.shape[0]:
+            cap = max(n, 2 * self.buf.shape[0])
+            new = np.full((cap, *self.buf.shape[1:]), self.fill, dtype=self.buf.dtype)
+            new[: self.n] = self.buf[: self.n]
+            self.buf = new
+
+    def resize(self, n: int) -> None:
+        """Grow to at least ``n`` rows (new rows hold ``fill``)."""
+        self.reserve(n)
+        self.n = max(self.n, n)
+
+    def extend(self, values: np.ndarray) -> None:
+        self.reserve(self.n + len(values))
+        self.buf[self.n : self.n + len(values)] = values
+        self.n += len(values)
+
+    @property
+    def view(self) -> np.ndarray:
+        return self.buf[: self.n]
+
+
+class VoxelScene:
+    """All surface voxels reconstructed so far with their latest features and labels.
+
+    Args:
+        voxel_size: grid spacing in metres (voxel centre = grid * voxel_size).
+        feature_names: network input features (see :func:`make_features`).
+    """
+
+    def __init__(self, voxel_size: float, feature_names: Sequence[str] = ("color",)) -> None:
+        if not float(voxel_size) > 0:
+            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        for n in feature_names:
+            _check_name(n)
+        self.voxel_size = float(voxel_size)
+        self.feature_names = tuple(feature_names)
+        self._grid = GrowArray(np.int32, (3,))
+        self._colors = GrowArray(np.uint8, (3,))
+        self._tsdf = GrowArray(np.float32)
+        self._semantic = GrowArray(np.int64, fill=-100)
+        self._instance = GrowArray(np.int64)
+        self._sorted = torch.zeros(0, dtype=torch.int64)  # sorted keys
+        self._rows = torch.zeros(0, dtype=torch.int64)  # row of each sorted key
+
+    def __len__(self) -> int:
+        return self._grid.n
+
+    # ------------------------------------------------------------------ views
+    @property
+    def grid(self) -> np.ndarray:
+        """int32 ``[N, 3]`` voxel grid coordinates (row order)."""
+        return self._grid.view
+
+    @property
+    def colors(self) -> np.ndarray:
+        """uint8 ``[N, 3]`` latest colours."""
+        return self._colors.view
+
+    @property
+    def gt_semantic(self) -> np.ndarray:
+        """int64 ``[N]`` ground-truth ScanNet-20 labels (-100 = unknown / ignore)."""
+        return self._semantic.view
+
+    @property
+    def gt_instance(self) -> np.ndarray:
+        """int64 ``[N]`` ground-truth instance ids (0 = none)."""
+        return self._instance.view
+
+    @property
+    def centres(self) -> np.ndarray:
+        """float64 ``[N, 3]`` voxel centres in metres."""
+        return self.grid.astype(np.float64) * self.voxel_size
+
+    def coords(self, rows: Tensor | None = None) -> Tensor:
+        """int32 ``[M, 4]`` sparse-tensor coordinates ``(0, x, y, z)`` of ``rows`` (default all)."""
+        g = torch.from_numpy(self.grid if rows is None else self.grid[rows.numpy()])
+        return torch.cat([torch.zeros(len(g), 1, dtype=torch.int32), g], dim=1)
+
+    def keys(self, rows: Tensor | None = None) -> Tensor:
+        """int64 ``[M]`` voxel keys of ``rows`` (default all)."""
+        return pack_keys(self.coords(rows))
+
+    def features(self, rows: Tensor | None = None) -> Tensor:
+        """float32 ``[M, C]`` network input features of ``rows`` (default all)."""
+        idx = slice(None) if rows is None else rows.numpy()
+        return make_features(self.feature_names, self._colors.view[idx], self._tsdf.view[idx])
+
+    def rows_of(self, keys: Tensor) -> Tensor:
+        """Row (int64 ``[M]``) of each voxel key, -1 where unknown."""
+        pos, found = lookup(self._sorted, keys.to(torch.int64))
+        if self._sorted.numel() == 0:
+            return torch.full_like(keys, -1, dtype=torch.int64)
+        return torch.where(found, self._rows[pos], torch.full_like(pos, -1))
+
+    def rows_of_coords(self, coords: Tensor) -> Tensor:
+        """Row of each sparse coordinate ``[M, 4]`` (batch column ignored), -1 where unknown."""
+        c = coords.clone()
+        c[:, 0] = 0
+        return self.rows_of(pack_keys(c))
+
+    # ----------------------------------------------------------------- update
+    def apply(self, grid: np.ndarray, colors: np.ndarray, tsdf: np.ndarray, semantic: np.ndarray,
+              instance: np.ndarray) -> tuple[Tensor, Tensor]:
+        """Insert or update voxels (one change set).
+
+        Args: grid int32 ``[M, 3]`` unique; colors uint8 ``[M, 3]``; tsdf float ``[M]``;
+        semantic, instance int64 ``[M]`` (kept from a voxel's first appearance).
+
+        Returns:
+            ``(rows int64 [M], is_new bool [M])`` aligned with the given voxels.
+        """
+        m = len(grid)
+        if m == 0:
+            return torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.bool)
+        coords = torch.cat([torch.zeros(m, 1, dtype=torch.int32), torch.from_numpy(np.asarray(grid, np.int32))], 1)
+        keys = pack_keys(coords)
+        rows = self.rows_of(keys)
+        is_new = rows < 0
+        if bool(is_new.any()):
+            nn = int(is_new.sum())
+            n0 = len(self)
+            new_rows = torch.arange(n0, n0 + nn, dtype=torch.int64)
+            rows[is_new] = new_rows
+            sel = is_new.numpy()
+            self._grid.extend(np.asarray(grid, np.int32)[sel])
+            self._colors.extend(np.asarray(colors)[sel])
+            self._tsdf.extend(np.asarray(tsdf)[sel])
+            self._semantic.extend(np.asarray(semantic, np.int64)[sel])
+            self._instance.extend(np.asarray(instance, np.int64)[sel])
+            table, old_pos, new_pos = insert(self._sorted, keys[is_new])
+            row_of = torch.empty(table.numel(), dtype=torch.int64)
+            row_of[old_pos] = self._rows
+            row_of[new_pos] = new_rows
+            self._sorted, self._rows = table, row_of
+        old = ~is_new
+        if bool(old.any()):
+            r, sel = rows[old].numpy(), old.numpy()
+            self._colors.buf[r] = np.asarray(colors)[sel]
+            self._tsdf.buf[r] = np.asarray(tsdf)[sel]
+        return rows, is_new
+
+    def nbytes(self) -> int:
+        """Bytes held by the voxel arrays and the key table."""
+        arrays = (self._grid, self._colors, self._tsdf, self._semantic, self._instance)
+        return sum(a.buf.nbytes for a in arrays) + 8 * (self._sorted.numel() + self._rows.numel())

@@ -1,0 +1,312 @@
+"""Export task: a trained InsConvNet -> a validated incremental-inference artifact.
+
+``export(cfg)`` (behind ``python -m export`` / ``python export/export.py``, config
+``conf/export.yaml``):
+
+1. reads the network: a Lightning checkpoint of :class:`insconv.lit.module.InsConvLitModule`
+   (``state_dict["net.*"]`` + ``hyper_parameters``, loaded with ``weights_only=True``) or a
+   plain state dict (``.pt`` / ``.pth`` / ``.safetensors``) with an optional model config;
+   the config may also be inferred from the state dict's keys and shapes;
+2. fits neighbour-propagation weights per SSC layer on calibration sequences
+   (:func:`insconv.incremental.validate.calibrate`);
+3. validates ``exact``, ``ins`` and ``ins_np`` against a full forward on every frame of the
+   validation sequences and fails (:class:`ExportError`, nothing written) when ``exact``
+   differs from full by more than ``export.exact_atol``;
+4. writes the artifact into a temporary directory beside ``out_dir``, loads it back with
+   :func:`insconv.incremental.load`, checks it reproduces the model, and renames it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from insconv.incremental.artifact import (
+    DTYPES,
+    MODEL_KEYS,
+    ArtifactError,
+    check_model_config,
+    check_state_dict,
+    load,
+    write_artifact,
+)
+from insconv.incremental.layers import MODES, UP_RULES
+from insconv.incremental.sequences import (
+    Sequence,
+    growth_sequence,
+    reconstructed_sequence,
+    room_scene,
+    room_sequence,
+    scene_features,
+)
+from insconv.incremental.validate import calibrate, full_forward, run_sequence, summarise
+from insconv.models.segmentation import InsConvNet
+
+log = logging.getLogger(__name__)
+SOURCES = ("room", "reconstructed", "growth")
+_MODEL_TARGETS = ("insconv.models.InsConvNet", "insconv.models.segmentation.InsConvNet",
+                  "insconv.lit.module.InsConvLitModule", "insconv.lit.InsConvLitModule")
+
+
+class ExportError(RuntimeError):
+    """The export cannot produce a valid artifact (bad input or failed validation)."""
+
+
+# -- reading the network ----------------------------------------------------------------------
+def infer_model_config(state: dict[str, torch.Tensor]) -> dict[str, int] | None:
+    """InsConvNet arguments from the keys and shapes of its state dict (None if not one)."""
+    try:
+        stem = state["backbone.stem.weight"]
+        sem = state["heads.semantic.weight"]
+        emb = state["heads.embedding.weight"]
+    except KeyError:
+        return None
+    levels = 0
+    prefix = "backbone.body"
+    while any(k.startswith(prefix + ".pre_blocks.") for k in state):
+        levels += 1
+        prefix += ".inner"
+    reps = len({m.group(1) for k in state if (m := re.match(r"backbone\.body\.pre_blocks\.(\d+)\.", k))})
+    if stem.dim() != 3 or levels < 1 or reps < 1:
+        return None
+    return {"in_channels": int(stem.shape[1]), "m": int(stem.shape[2]), "levels": levels, "reps": reps,
+            "num_classes": int(sem.shape[0]), "embed_dim": int(emb.shape[0])}
+
+
+def _config_from(spec: Any, what: str) -> dict[str, int | None]:
+    if spec is None:
+        return {}
+    if not isinstance(spec, dict):
+        raise ExportError(f"{what}: expected a mapping, got {type(spec).__name__}")
+    target = spec.get("_target_")
+    if target is not None and target not in _MODEL_TARGETS:
+        raise ExportError(f"{what}: _target_ {target!r} is not an InsConvNet (or its LightningModule)")
+    return {k: spec[k] for k in MODEL_KEYS if k in spec}
+
+
+def read_network(ckpt: str | Path, model_cfg: dict | None = None, net_prefix: str = "net.") -> tuple[InsConvNet, dict]:
+    """The network of a checkpoint or plain state dict, and a provenance record.
+
+    Config precedence: ``model_cfg`` > the checkpoint's ``hyper_parameters`` > inferred from
+    the state dict. Raises :class:`ExportError` for an unreadable file, a checkpoint without
+    ``net_prefix`` parameters, or weights that do not fit the config.
+    """
+    p = Path(ckpt)
+    if not p.is_file():
+        raise ExportError(f"ckpt: {p} not found")
+    hparams: dict = {}
+    if p.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            state, kind = load_file(str(p)), "safetensors state dict"
+        except Exception as e:  # noqa: BLE001
+            raise ExportError(f"ckpt: {p}: cannot read safetensors ({e})") from e
+    else:
+        try:
+            obj = torch.load(p, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - re-raised with the file name
+            raise ExportError(f"ckpt: {p}: cannot load with weights_only=True ({e})") from e
+        if isinstance(obj, dict) and "state_dict" in obj:
+            kind = "lightning checkpoint"
+            hparams = dict(obj.get("hyper_parameters") or {})
+            full = obj["state_dict"]
+            state = {k[len(net_prefix):]: v for k, v in full.items() if k.startswith(net_prefix)}
+            if not state:
+                some = list(full)[:3]
+                raise ExportError(f"ckpt: {p}: no parameters under {net_prefix!r} (keys look like {some}); "
+                                  "is it a checkpoint of another model?")
+        elif isinstance(obj, dict) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+            state, kind = obj, "state dict"
+        else:
+            raise ExportError(f"ckpt: {p}: neither a Lightning checkpoint nor a state dict of tensors")
+    cfg: dict[str, Any] = {}
+    inferred = infer_model_config(state)
+    if inferred is None:
+        raise ExportError(f"ckpt: {p}: not an InsConvNet state dict (no backbone.stem / heads weights); "
+                          "is it a checkpoint of another model?")
+    cfg.update(inferred)
+    cfg.update({k: v for k, v in _config_from(hparams, "hyper_parameters").items() if v is not None})
+    cfg.update({k: v for k, v in _config_from(model_cfg, "model").items() if v is not None})
+    try:
+        cfg = check_model_config({k: int(v) for k, v in cfg.items()}, "model")
+        model = InsConvNet(**cfg)
+        check_state_dict(model, state, f"ckpt {p}")
+    except (ArtifactError, ValueError) as e:
+        raise ExportError(f"{e}; is it a checkpoint of another model?") from e
+    model.load_state_dict(state)
+    return model.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg}
+
+
+# -- sequences ----------------------------------------------------------------------------------
+def _features_for(in_channels: int) -> tuple[str, ...]:
+    if in_channels == 3:
+        return ("color",)
+    if in_channels == 4:
+        return ("color", "tsdf")
+    raise ExportError(f"source 'reconstructed' provides colour (3) or colour+tsdf (4) channels; "
+                      f"the model has {in_channels} input channels (use source=room)")
+
+
+def make_sequences(spec: dict, in_channels: int) -> list[Sequence]:
+    """Sequences of a calibration / validation spec: ``source`` (room | reconstructed |
+    growth), ``sequences``, ``frames``, ``voxel_size``, ``seed`` (+ source extras)."""
+    source = spec.get("source", "room")
+    if source not in SOURCES:
+        raise ExportError(f"sequence source must be one of {SOURCES}, got {source!r}")
+    n, frames, vs, seed = int(spec["sequences"]), int(spec["frames"]), float(spec["voxel_size"]), int(spec["seed"])
+    if n < 1 or frames < 2:
+        raise ExportError(f"need sequences >= 1 and frames >= 2, got {n}, {frames}")
+    out = []
+    for i in range(n):
+        s = seed + i
+        if source == "room":
+            out.append(room_sequence(vs, frames, seed=s, channels=in_channels,
+                                     yaw_step_deg=float(spec.get("yaw_step_deg", 5.0))))
+        elif source == "growth":
+            sc = room_scene(vs, s)
+            feats = scene_features(sc.colour, sc.normal, sc.centre, in_channels)
+            out.append(growth_sequence(sc.coords, feats, frames, seed=s, name=f"growth(room {s})"))
+        else:
+            out.append(reconstructed_sequence(vs, frames, room_seed=s, room_type=spec.get("room_type", "living_room"),
+                                              width=int(spec.get("width", 160)), height=int(spec.get("height", 120)),
+                                              features=_features_for(in_channels),
+                                              frame_step=int(spec.get("frame_step", 2))))
+    return out
+
+
+# -- the task -------------------------------------------------------------------------------------
+CONFIG_KEYS = ("ckpt", "model", "net_prefix", "out_dir", "overwrite", "device", "dtype", "seed", "threads", "export")
+
+
+def _plain(cfg: Any) -> dict:
+    """The export's config keys as plain containers (only these are resolved, so a composed
+    config works outside a Hydra run too)."""
+    if isinstance(cfg, dict):
+        return cfg
+    from omegaconf import DictConfig, OmegaConf
+
+    out = {}
+    for k in CONFIG_KEYS:
+        v = cfg.get(k)
+        out[k] = OmegaConf.to_container(v, resolve=True) if isinstance(v, DictConfig) else v
+    return out
+
+
+def _publish_permissions(d: Path) -> None:
+    """``mkdtemp`` makes a private directory; give the artifact the usual umask permissions."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(d, 0o777 & ~mask)
+    for f in d.iterdir():
+        os.chmod(f, 0o666 & ~mask)
+
+
+def _replace_dir(tmp: Path, out: Path, overwrite: bool) -> None:
+    if out.exists():
+        if not overwrite:
+            raise ExportError(f"out_dir {out} exists; pass overwrite=true or another out_dir")
+        old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
+        os.replace(out, old / out.name)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def export(cfg: Any) -> dict:
+    """Run the export described by ``cfg`` (see ``conf/export.yaml``); returns a summary dict
+    (``out_dir``, ``passed``, per-mode ``summary``). Raises :class:`ExportError`."""
+    c = _plain(cfg)
+    e = c.get("export") or {}
+    if not c.get("ckpt"):
+        raise ExportError("ckpt: give the checkpoint or state dict to export (ckpt=...)")
+    out = Path(c["out_dir"]).resolve()
+    if out.exists() and not c.get("overwrite", False):
+        raise ExportError(f"out_dir {out} exists; pass overwrite=true or another out_dir")
+    mode, up_rule = e.get("mode", "ins_np"), e.get("up_rule", "restrict")
+    if mode not in MODES or up_rule not in UP_RULES:
+        raise ExportError(f"export.mode must be in {MODES} and export.up_rule in {UP_RULES}, got {mode!r}, {up_rule!r}")
+    dtype = DTYPES.get(str(c.get("dtype", "float32")))
+    if dtype is None:
+        raise ExportError(f"dtype must be one of {sorted(DTYPES)}, got {c.get('dtype')!r}")
+    atol = float(e.get("exact_atol", 1e-4))
+    if c.get("threads"):
+        torch.set_num_threads(int(c["threads"]))
+    torch.manual_seed(int(c.get("seed", 0)))
+    t_start = time.perf_counter()
+
+    model, source = read_network(c["ckpt"], c.get("model"), c.get("net_prefix", "net."))
+    model = model.to(device=torch.device(c.get("device", "cpu")), dtype=dtype).eval()
+    cfg_model = source["config"]
+    log.info("exporting %s (%s): %s", source["checkpoint"], source["kind"], cfg_model)
+
+    cal = dict(e.get("calibration") or {})
+    val = dict(e.get("validation") or {})
+    t0 = time.perf_counter()
+    cal_seqs = make_sequences(cal, cfg_model["in_channels"])
+    neighbour, cal_report = calibrate(
+        model, cal_seqs, up_rule=up_rule, max_sites=int(cal.get("max_sites", 2000)), steps=int(cal.get("steps", 200)),
+        lr=float(cal.get("lr", 0.05)), seed=int(c.get("seed", 0)), targets=cal.get("targets", "exact"),
+        rounds=int(cal.get("rounds", 2)))
+    cal_seconds = time.perf_counter() - t0
+    log.info("calibrated neighbour propagation on %d sequence(s) in %.1fs", len(cal_seqs), cal_seconds)
+
+    t0 = time.perf_counter()
+    val_seqs = make_sequences(val, cfg_model["in_channels"])
+    seq_reports, records = [], []
+    for seq in val_seqs:
+        rec = run_sequence(model, seq, ("exact", "ins", "ins_np"), neighbour, up_rule, val.get("refresh_every"))
+        seq_reports.append({"name": seq.name, "frames": rec, "summary": summarise(rec)})
+        records += rec
+    summary = summarise(records)
+    exact_err = summary["exact"]["max_abs_all"]
+    worst = max(((r["modes"]["exact"]["all"]["max_abs"], s["name"], r["frame"])
+                 for s in seq_reports for r in s["frames"]), default=(0.0, "", 0))
+    passed = exact_err <= atol
+    verdict = (f"exact mode max abs feature error {exact_err:.3g} (worst: {worst[1]} frame {worst[2]}) "
+               f"{'<=' if passed else '>'} tolerance {atol:g} ({str(dtype).replace('torch.', '')})")
+    report = {
+        "meta": {"checkpoint": source["checkpoint"], "kind": source["kind"], "model": cfg_model,
+                 "dtype": str(dtype).replace("torch.", ""), "default_mode": mode, "up_rule": up_rule,
+                 "exact_atol": atol, "calibration": cal, "validation": val,
+                 "calibration_seconds": round(cal_seconds, 2),
+                 "validation_seconds": round(time.perf_counter() - t0, 2), "threads": torch.get_num_threads()},
+        "passed": passed, "verdict": verdict, "summary": summary, "calibration": cal_report,
+        "sequences": seq_reports,
+    }
+    if not passed:
+        raise ExportError(f"validation failed: {verdict}; no artifact written")
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    try:
+        write_artifact(tmp, model, neighbour, {"mode": mode, "up_rule": up_rule}, report,
+                       {**source, "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        _check_round_trip(tmp, model, val_seqs[0], atol)
+        _publish_permissions(tmp)
+        _replace_dir(tmp, out, bool(c.get("overwrite", False)))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("wrote %s in %.1fs: %s", out, time.perf_counter() - t_start, verdict)
+    return {"out_dir": str(out), "passed": passed, "verdict": verdict, "summary": summary}
+
+
+def _check_round_trip(path: Path, model: InsConvNet, seq: Sequence, atol: float) -> None:
+    """The written artifact, loaded back, must reproduce the model's full forward."""
+    net = load(path, next(model.parameters()).device, mode="exact")
+    f0 = seq.frames[0]
+    out = net.reset(f0.coords, f0.feats)
+    ref = full_forward(model, f0.coords, f0.feats)
+    err = float((out.features - ref["features"]).abs().max()) if out.features.numel() else 0.0
+    if err > atol:
+        raise ExportError(f"artifact round trip: loaded network differs from the model by {err:.3g}")

@@ -1,0 +1,233 @@
+"""Online evaluation task: ``run(cfg)`` (``mode=online`` or ``mode=ablation``) behind eval.py.
+
+Composes ``conf/online.yaml``. The network comes from an exported artifact (``artifact=``:
+every method), a Lightning checkpoint (``checkpoint=``) or a model config with random weights
+(``model=``, for mechanics only). Writes into ``out_dir``: ``metrics.json``, ``report.md``,
+``curves.png``, ``timing.png``, per-scene coloured PLYs and, on request, per-frame predictions
+and ScanNet submission files. Standalone: ``python -m insconv.tasks.online [overrides]``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from insconv.models import InsConvNet
+from insconv.online.pipeline import OnlinePipeline, PipelineConfig
+from insconv.online.runner import RunSettings, SequenceInput, dataset_sequences, run_methods
+from insconv.online.sources import (
+    IncrementalNetwork,
+    PlainNetwork,
+    incremental_from_model,
+    load_artifact,
+    set_mode,
+)
+
+log = logging.getLogger(__name__)
+CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+
+
+def _plain_model(cfg: DictConfig) -> InsConvNet:
+    if cfg.get("checkpoint"):
+        from insconv.lit import load_model  # Lightning-free checkpoint reader
+
+        return load_model(cfg.checkpoint)
+    if cfg.get("model"):
+        model = instantiate(cfg.model)
+        if not isinstance(model, InsConvNet):
+            raise ValueError(f"model: expected an InsConvNet config, got {type(model).__name__}")
+        return model
+    raise ValueError("online: give artifact=<exported dir>, checkpoint=<ckpt> or model=<config>")
+
+
+def network_factory(cfg: DictConfig) -> Callable[[str], IncrementalNetwork | PlainNetwork]:
+    """``method -> network`` built from ``cfg.artifact`` / ``cfg.checkpoint`` / ``cfg.model``."""
+    device = torch.device(cfg.get("device") or "cpu")
+    cache: dict[str, Any] = {}
+
+    def make(method: str):
+        incremental = method in ("ins", "ins_np", "exact")
+        if cfg.get("artifact"):
+            if "net" not in cache:
+                cache["net"], cache["plain"] = load_artifact(cfg.artifact, method if incremental else "ins", device)
+            if not incremental:
+                return cache["plain"]
+            set_mode(cache["net"], method)
+            return IncrementalNetwork(cache["net"], device, reference=cache["plain"])
+        if "model" not in cache:
+            cache["model"] = _plain_model(cfg)
+        plain = PlainNetwork(cache["model"], device)
+        if not incremental:
+            return plain
+        return IncrementalNetwork(incremental_from_model(cache["model"], method, device), device, reference=plain)
+
+    return make
+
+
+def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None = None
+                     ) -> Callable[..., OnlinePipeline]:
+    """``(method, uncertainty, **PipelineConfig overrides) -> OnlinePipeline`` from ``cfg.online``."""
+    oc = cfg.online
+    make_network = make_network or network_factory(cfg)
+    pipe_kw = OmegaConf.to_container(oc.pipeline, resolve=True)
+
+    def make(method: str, uncertainty: bool, **overrides: Any) -> OnlinePipeline:
+        return OnlinePipeline(
+            PipelineConfig(method=method, uncertainty=uncertainty, **{**pipe_kw, **overrides}),
+            make_network(method),
+            reconstruction=instantiate(oc.reconstruction),
+            clusterer=instantiate(oc.clustering),
+            instance_fusion=instantiate(oc.instance_fusion),
+            semantic_fusion=instantiate(oc.semantic_fusion),
+            feature_names=tuple(oc.features),
+        )
+
+    return make
+
+
+def sequences_from_cfg(cfg: DictConfig, split: str | None = None, max_frames: int | None = None,
+                       frame_step: int | None = None, scenes: list[str] | None = None) -> list[SequenceInput]:
+    """The sequences of ``cfg.data`` (ScanNet v2 layout root); arguments override it."""
+    d = cfg.data
+    return list(dataset_sequences(
+        d.root, split if split is not None else d.split, scenes=scenes or d.get("scenes"),
+        frame_step=frame_step or d.get("frame_step", 1),
+        max_frames=max_frames if max_frames is not None else d.get("max_frames"),
+        label_tolerance=d.get("label_tolerance", 0.1),
+        labels=cfg.online.eval.get("labels", True),
+    ))  # fmt: skip
+
+
+def settings_from_cfg(cfg: DictConfig, out_dir: Path) -> RunSettings:
+    oc = cfg.online
+    return RunSettings(
+        eval_every=int(oc.eval.every),
+        save_every=int(oc.outputs.save_every),
+        progress=bool(oc.outputs.progress),
+        min_region_size=int(oc.eval.min_region_size),
+        out_dir=out_dir,
+    )
+
+
+def output_dir(cfg: DictConfig) -> Path:
+    """``cfg.out_dir``, else the Hydra run dir, else ``outputs/online/<time>``."""
+    if cfg.get("out_dir"):
+        return Path(cfg.out_dir)
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:  # not under @hydra.main
+        import time
+
+        return Path("outputs/online") / time.strftime("%Y-%m-%d_%H-%M-%S")
+
+
+def _setup(cfg: DictConfig) -> None:
+    torch.manual_seed(int(cfg.get("seed") or 0))
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))
+
+
+def run_online(cfg: DictConfig) -> dict[str, Any]:
+    """Run ``cfg.online.methods`` on the sequences of ``cfg.data`` and write the reports.
+
+    Returns ``{method: summary}`` plus ``"primary"``: the first method's final mIoU.
+    """
+    from insconv.online.report import write_run_report
+
+    _setup(cfg)
+    out_dir = output_dir(cfg)
+    oc = cfg.online
+    seqs = sequences_from_cfg(cfg)
+    voxel = float(oc.reconstruction.voxel_size)
+
+    def on_result(res, pipe: OnlinePipeline) -> None:
+        from insconv.online.report import write_prediction_plys
+        from insconv.online.runner import export_submission
+
+        if res.prediction is None:
+            return
+        tag = res.method.replace("+", "_")
+        if oc.outputs.ply:
+            write_prediction_plys(res.prediction, voxel, out_dir / "ply" / tag, res.name)
+        if oc.outputs.submission:
+            seq = next(s for s in seqs if s.name == res.name)
+            if seq.mesh_vertices is None:
+                raise ValueError(f"{res.name}: submission export needs the scene mesh (online.eval.labels)")
+            export_submission(res, seq.mesh_vertices, voxel, out_dir / "submission" / tag)
+
+    runs = run_methods(list(oc.methods), pipeline_factory(cfg), seqs, settings_from_cfg(cfg, out_dir), on_result)
+    summary = write_run_report(runs, out_dir, config=OmegaConf.to_container(cfg, resolve=True))
+    first = next(iter(runs.values()))
+    summary["primary"] = first.metrics.get("miou")
+    log.info("online results written to %s", out_dir)
+    return summary
+
+
+def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
+    """Paper Tables 4-7 on ``cfg.online.ablation.split``; writes ``cfg.online.ablation.results``."""
+    from insconv.online.ablation import AblationSpec, run_ablation
+
+    _setup(cfg)
+    ab = cfg.online.ablation
+    seqs = sequences_from_cfg(cfg, split=ab.split, max_frames=ab.max_frames, frame_step=ab.frame_step,
+                              scenes=ab.get("scenes"))
+    nc = ab.no_consistency
+    no_cons = None
+    if nc.get("artifact") or nc.get("checkpoint") or nc.get("model"):
+        cfg2 = cfg.copy()
+        OmegaConf.set_struct(cfg2, False)
+        cfg2.artifact, cfg2.checkpoint, cfg2.model = nc.get("artifact"), nc.get("checkpoint"), nc.get("model")
+        no_cons = pipeline_factory(cfg2)
+    source = cfg.get("artifact") or cfg.get("checkpoint") or "random weights (model=...)"
+    d = cfg.data
+    setup = [
+        f"command: `python -m insconv.tasks.online mode=ablation {' '.join(_overrides())}`".rstrip(),
+        f"data: `{d.root}` split `{ab.split}`, {len(seqs)} sequences "
+        f"({', '.join(s.name for s in seqs)}), frame step {ab.frame_step}, max frames {ab.max_frames}",
+        f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "
+        f"Table 6 model: {nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
+        f"pipeline: theta {cfg.online.pipeline.theta}, refresh every {cfg.online.pipeline.refresh_every} frames, "
+        f"alpha {cfg.online.instance_fusion.alpha}",
+    ]
+    out_dir = output_dir(cfg)
+    spec = AblationSpec(pipeline_factory(cfg), seqs, settings_from_cfg(cfg, out_dir), out_dir,
+                        Path(ab.results), no_consistency=no_cons, setup=setup, device=str(cfg.get("device") or "cpu"))
+    return run_ablation(spec)
+
+
+def _overrides() -> list[str]:
+    """The command-line overrides of the current Hydra run (empty outside one)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return list(HydraConfig.get().overrides.task)
+    except Exception:  # not running under @hydra.main (e.g. compose in tests)
+        return []
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    """Dispatch on ``cfg.mode``: ``online`` or ``ablation``."""
+    mode = cfg.get("mode", "online")
+    if mode == "online":
+        return run_online(cfg)
+    if mode == "ablation":
+        return run_ablation_task(cfg)
+    raise ValueError(f"mode must be 'online' or 'ablation', got {mode!r}")
+
+
+def main() -> None:
+    import hydra
+
+    hydra.main(config_path=CONF_DIR, config_name="online", version_base="1.3")(run)()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""Training task: ``train(cfg) -> float`` (the optimised metric), behind train.py.
+
+Composes nothing itself: the config (``conf/train.yaml``) arrives resolved by Hydra (or by
+``hydra.compose`` in tests). Seeds everything (workers included), builds data module, model,
+callbacks, loggers and trainer from their ``_target_`` specs, fits (resuming from
+``ckpt_path``: ``last`` or a path), validates the best checkpoint, writes ``train.json``
+into the run directory and returns ``cfg.optimized_metric``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from hydra.utils import instantiate
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from omegaconf import DictConfig
+
+from insconv.lit.callbacks import TorchThreads
+from insconv.tasks._hydra import instantiate_group, output_dir, to_primitive, write_json
+
+log = logging.getLogger(__name__)
+
+
+def build(cfg: DictConfig) -> tuple[Any, Any, Any]:
+    """(datamodule, LightningModule, Trainer) from the config."""
+    datamodule = instantiate(cfg.data)
+    in_channels = cfg.model.get("in_channels")
+    if in_channels is None:
+        in_channels = datamodule.in_channels
+    elif int(in_channels) != datamodule.in_channels:
+        raise ValueError(
+            f"model.in_channels={in_channels} but data.features {list(cfg.data.features)} give "
+            f"{datamodule.in_channels} channels (leave model.in_channels null)"
+        )
+    model = instantiate(cfg.model, in_channels=int(in_channels), loss=to_primitive(cfg.get("loss")))
+    callbacks = instantiate_group(cfg.get("callbacks"), "callbacks")
+    callbacks.append(TorchThreads(cfg.get("threads")))
+    loggers = instantiate_group(cfg.get("logger"), "logger")
+    if not loggers:
+        callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
+    trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, _convert_="all")
+    for lg in trainer.loggers:
+        lg.log_hyperparams({k: to_primitive(cfg.get(k)) for k in ("data", "loss", "trainer", "seed", "tags")})
+    return datamodule, model, trainer
+
+
+def train(cfg: DictConfig) -> float:
+    """Fit, validate the best checkpoint, return ``cfg.optimized_metric`` (float)."""
+    t0 = time.perf_counter()
+    if cfg.get("seed") is not None:
+        L.seed_everything(int(cfg.seed), workers=True)
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))
+    datamodule, model, trainer = build(cfg)
+    metrics: dict[str, float] = {}
+    if cfg.get("train", True):
+        trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+    ckpt = trainer.checkpoint_callback if isinstance(trainer.checkpoint_callback, ModelCheckpoint) else None
+    best = ckpt.best_model_path if ckpt is not None else ""
+    if cfg.get("validate_best", True) and best and not trainer.fast_dev_run:
+        log.info("validating the best checkpoint %s", best)
+        trainer.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
+        metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+    name = cfg.get("optimized_metric")
+    if name and name not in metrics:
+        raise ValueError(f"optimized_metric {name!r} was not logged; have {sorted(metrics)}")
+    value = float(metrics[name]) if name else float("nan")
+    last = ckpt.last_model_path if ckpt is not None else ""
+    if ckpt is not None and not last and ckpt.dirpath and (Path(ckpt.dirpath) / "last.ckpt").is_file():
+        last = str(Path(ckpt.dirpath) / "last.ckpt")  # ddp_spawn: the path was set in a worker
+    epochs, step = trainer.current_epoch, trainer.global_step
+    if last and Path(last).is_file():  # the loop state of spawned workers lives only in the checkpoint
+        state = torch.load(last, map_location="cpu", weights_only=True, mmap=True)
+        epochs, step = int(state["epoch"]) + 1, int(state["global_step"])
+    if trainer.is_global_zero:
+        write_json(output_dir(cfg) / "train.json", {
+            "optimized_metric": name, "value": value, "metrics": metrics, "best_checkpoint": best,
+            "last_checkpoint": last, "epochs": epochs, "global_step": step,
+            "seconds": time.perf_counter() - t0,
+        })  # fmt: skip
+    log.info("%s = %.4f (%.0f s)", name, value, time.perf_counter() - t0)
+    return value

@@ -1,0 +1,87 @@
+"""Group augmentation: one sampled transform, identical on every member."""
+
+import numpy as np
+import pytest
+
+from insconv.data.transforms import (
+    AugmentConfig,
+    GroupTransform,
+    identity_transform,
+    sample_transform,
+)
+
+
+def _cloud(n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform([0, 0, 0], [4, 3, 2.5], size=(n, 3))
+
+
+def test_identity_keeps_positions_and_colours():
+    t = sample_transform(None, np.random.default_rng(0), _cloud(), 0.05)
+    p = _cloud()
+    assert np.allclose(t.coords(p), p, atol=1e-6)
+    c = np.array([[0, 128, 255]], np.uint8)
+    assert np.array_equal(t.colors(c), c.astype(np.float32))
+    assert isinstance(identity_transform(), GroupTransform)
+
+
+def test_same_transform_on_subset_gives_subset_including_elastic():
+    cfg = AugmentConfig(elastic=((0.3, 0.05), (1.0, 0.2)))
+    pts = _cloud(800)
+    t = sample_transform(cfg, np.random.default_rng(3), pts, 0.05)
+    sub = np.random.default_rng(1).choice(len(pts), 200, replace=False)
+    full = t.coords(pts)
+    part = t.coords(pts[sub])
+    assert np.array_equal(full[sub], part)
+    assert not np.allclose(full, pts, atol=1e-2)  # it did move the points
+
+
+def test_rigid_part_preserves_distances_and_normals_follow():
+    cfg = AugmentConfig(scale=(1.0, 1.0), flip_x=1.0, jitter_offset=False)
+    pts = _cloud(50)
+    t = sample_transform(cfg, np.random.default_rng(5), pts, 0.05)
+    q = t.coords(pts)
+    d0 = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    d1 = np.linalg.norm(q[:, None] - q[None], axis=-1)
+    assert np.allclose(d0, d1, atol=1e-4)
+    assert np.isclose(np.linalg.det(t.rotation), -1.0)  # flipped
+    # a surface normal maps like a direction: n' = R n
+    n = np.array([[1.0, 0, 0]], np.float32)
+    assert np.allclose(t.normals(n), (t.rotation @ n.T).T, atol=1e-6)
+    assert np.allclose(q[:, 2] - q[:, 2].min(), pts[:, 2] - pts[:, 2].min(), atol=1e-5)  # z stays up
+
+
+def test_scale_and_colour_ranges():
+    cfg = AugmentConfig(scale=(1.5, 1.5), rotate_z=0, flip_x=0, jitter_offset=False,
+                        brightness=0.5, contrast=0.5, color_gain=0.2)
+    pts = _cloud(20)
+    t = sample_transform(cfg, np.random.default_rng(0), pts, 0.05)
+    q = t.coords(pts)
+    assert np.allclose(np.ptp(q, 0), 1.5 * np.ptp(pts, 0), atol=1e-5)
+    c = np.random.default_rng(0).integers(0, 256, (100, 3)).astype(np.uint8)
+    j = t.colors(c)
+    assert j.min() >= 0 and j.max() <= 255 and not np.allclose(j, c)
+    assert np.array_equal(t.colors(c[:10]), j[:10])  # per-point identical across members
+
+
+def test_sampling_is_deterministic_by_rng():
+    cfg = AugmentConfig(elastic=((0.5, 0.1),))
+    pts = _cloud(100)
+    a = sample_transform(cfg, np.random.default_rng(7), pts, 0.05).coords(pts)
+    b = sample_transform(cfg, np.random.default_rng(7), pts, 0.05).coords(pts)
+    c = sample_transform(cfg, np.random.default_rng(8), pts, 0.05).coords(pts)
+    assert np.array_equal(a, b) and not np.allclose(a, c)
+
+
+@pytest.mark.parametrize("bad", [dict(scale=(0.0, 1.0)), dict(scale=(1.2, 1.1)), dict(flip_x=1.5),
+                                 dict(elastic=((0.0, 0.1),)), dict(brightness=-0.1)])
+def test_bad_config_raises(bad):
+    with pytest.raises(ValueError, match="augment"):
+        AugmentConfig(**bad)
+
+
+def test_from_dict():
+    assert AugmentConfig.from_dict(None) is None
+    assert AugmentConfig.from_dict({"enabled": False, "scale": [1, 2]}) is None
+    cfg = AugmentConfig.from_dict({"scale": [0.8, 1.2], "elastic": [[0.2, 0.04]]})
+    assert cfg.scale == (0.8, 1.2) and cfg.elastic == ((0.2, 0.04),)

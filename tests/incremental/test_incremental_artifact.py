@@ -1,0 +1,176 @@
+"""Artifact round trip, Lightning/Hydra-free loading, and every kind of bad artifact."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+from incremental.inckit import scene_sequence, tiny_model
+from safetensors.torch import load_file, save_file
+
+from insconv.incremental import ArtifactError, IncrementalNet, NeighbourWeights, load
+from insconv.incremental.artifact import FILES, _sha256, write_artifact
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def _neighbour(net: IncrementalNet) -> dict[str, NeighbourWeights]:
+    g = torch.Generator().manual_seed(0)
+    return {n: NeighbourWeights(torch.randn(op.in_channels, generator=g), torch.tensor(0.1),
+                                torch.tensor(0.5)) for n, op in net.ssc_layers.items()}
+
+
+@pytest.fixture
+def artifact(tmp_path):
+    model = tiny_model(torch.float32, m=4, levels=3, reps=1, seed=3)
+    npw = _neighbour(IncrementalNet(model))
+    d = tmp_path / "art"
+    d.mkdir()
+    write_artifact(d, model, npw, {"mode": "ins_np", "up_rule": "siblings"}, None, {"checkpoint": "test"})
+    return d, model, npw
+
+
+def _rewrite_checksum(d: Path, name: str) -> None:
+    fmt = json.loads((d / FILES["format"]).read_text())
+    fmt["files"][name] = _sha256(d / name)
+    (d / FILES["format"]).write_text(json.dumps(fmt))
+
+
+def test_round_trip_reproduces_the_network(artifact):
+    d, model, npw = artifact
+    net = load(d)
+    assert net.mode == "ins_np" and net.up_rule == "siblings"
+    assert set(net.neighbour_weights) == set(npw)
+    ref = IncrementalNet(model, mode="ins_np", neighbour=npw, up_rule="siblings")
+    seq = scene_sequence(frames=4, seed=3, dtype=torch.float32)
+    for i, fr in enumerate(seq.frames):
+        a = net.reset(fr.coords, fr.feats) if i == 0 else net.step(fr.coords, fr.feats)
+        b = ref.reset(fr.coords, fr.feats) if i == 0 else ref.step(fr.coords, fr.feats)
+        assert torch.equal(a.rows, b.rows)
+        assert torch.equal(a.logits, b.logits) and torch.equal(a.features, b.features)
+    assert load(d, mode="exact").mode == "exact"
+
+
+def test_load_imports_neither_lightning_nor_hydra(artifact):
+    d, _, _ = artifact
+    code = textwrap.dedent(f"""
+        import sys
+        from importlib.abc import MetaPathFinder
+
+        class Block(MetaPathFinder):
+            def find_spec(self, name, path, target=None):
+                if name.split(".")[0] in ("lightning", "pytorch_lightning", "hydra", "omegaconf"):
+                    raise ImportError("blocked: " + name)
+                return None
+
+        sys.meta_path.insert(0, Block())
+        import torch
+        from insconv.incremental import load
+        net = load({str(d)!r}, "cpu")
+        c = torch.tensor([[0, 0, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]], dtype=torch.int32)
+        out = net.reset(c, torch.randn(3, 3))
+        assert out.logits.shape == (3, 5)
+        bad = [m for m in sys.modules if m.split(".")[0] in ("lightning", "hydra", "omegaconf")]
+        assert not bad, bad
+        print("ok")
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().endswith("ok")
+
+
+@pytest.mark.parametrize("name", [FILES["format"], FILES["config"], FILES["weights"], FILES["neighbour"]])
+def test_missing_file(artifact, name):
+    d, _, _ = artifact
+    (d / name).unlink()
+    with pytest.raises(ArtifactError, match="missing"):
+        load(d)
+
+
+def test_not_a_directory(tmp_path):
+    with pytest.raises(ArtifactError, match="not found"):
+        load(tmp_path / "nothing")
+
+
+def test_version_and_format_mismatch(artifact):
+    d, _, _ = artifact
+    fmt = json.loads((d / FILES["format"]).read_text())
+    (d / FILES["format"]).write_text(json.dumps({**fmt, "version": 99}))
+    with pytest.raises(ArtifactError, match="version 99"):
+        load(d)
+    (d / FILES["format"]).write_text(json.dumps({**fmt, "format": "something-else"}))
+    with pytest.raises(ArtifactError, match="format 'something-else'"):
+        load(d)
+
+
+def test_modified_file_fails_the_checksum(artifact):
+    d, _, _ = artifact
+    with open(d / FILES["weights"], "r+b") as f:
+        f.seek(-4, 2)
+        f.write(b"\x00\x01\x02\x03")
+    with pytest.raises(ArtifactError, match="checksum"):
+        load(d)
+
+
+def test_weights_that_do_not_fit_the_config(artifact):
+    d, _, _ = artifact
+    cfg = json.loads((d / FILES["config"]).read_text())
+    cfg["model"]["m"] = 8
+    (d / FILES["config"]).write_text(json.dumps(cfg))
+    _rewrite_checksum(d, FILES["config"])
+    with pytest.raises(ArtifactError, match="has shape"):
+        load(d)
+    cfg["model"]["m"], cfg["model"]["levels"] = 4, 4
+    (d / FILES["config"]).write_text(json.dumps(cfg))
+    _rewrite_checksum(d, FILES["config"])
+    with pytest.raises(ArtifactError, match="do not fit"):
+        load(d)
+    cfg["model"]["levels"] = "3"
+    (d / FILES["config"]).write_text(json.dumps(cfg))
+    _rewrite_checksum(d, FILES["config"])
+    with pytest.raises(ArtifactError, match="positive int"):
+        load(d)
+
+
+def test_weights_of_another_model(artifact):
+    d, _, _ = artifact
+    save_file({"encoder.weight": torch.zeros(3, 3)}, str(d / FILES["weights"]))
+    _rewrite_checksum(d, FILES["weights"])
+    with pytest.raises(ArtifactError, match="missing"):
+        load(d)
+
+
+def test_bad_neighbour_weights(artifact):
+    d, _, _ = artifact
+    nb = load_file(str(d / FILES["neighbour"]))
+    bad = dict(nb)
+    bad["backbone.stem.weight"] = torch.zeros(7)
+    save_file(bad, str(d / FILES["neighbour"]))
+    _rewrite_checksum(d, FILES["neighbour"])
+    with pytest.raises(ArtifactError, match="backbone.stem"):
+        load(d)
+    save_file({**nb, "backbone.extra.weight": torch.zeros(3), "backbone.extra.bias": torch.zeros(()),
+               "backbone.extra.gamma": torch.zeros(())}, str(d / FILES["neighbour"]))
+    _rewrite_checksum(d, FILES["neighbour"])
+    with pytest.raises(ArtifactError, match="no SSC layer"):
+        load(d)
+
+
+def test_bad_incremental_config(artifact):
+    d, _, _ = artifact
+    cfg = json.loads((d / FILES["config"]).read_text())
+    cfg["incremental"]["mode"] = "turbo"
+    (d / FILES["config"]).write_text(json.dumps(cfg))
+    _rewrite_checksum(d, FILES["config"])
+    with pytest.raises(ArtifactError, match="mode"):
+        load(d)

@@ -1,0 +1,232 @@
+"""The per-frame online pipeline end to end on a tiny room, in every mode."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from online.onlinekit import tiny_clusterer, tiny_input, tiny_model, tiny_recon
+
+from insconv.online.pipeline import STAGES, OnlinePipeline, PipelineConfig
+from insconv.online.selection import frustum_mask
+from insconv.online.sources import IncrementalNetwork, PlainNetwork, incremental_from_model
+
+PLAIN = ("full", "frustum", "blocks")
+INCREMENTAL = ("ins", "ins_np", "exact")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return tiny_input(n=8)
+
+
+def _network(method: str, model):
+    plain = PlainNetwork(model)
+    if method in PLAIN:
+        return plain
+    return IncrementalNetwork(incremental_from_model(model, method), reference=plain)
+
+
+def _pipeline(method: str, uncertainty: bool = False, model=None, recon=None, **kw) -> OnlinePipeline:
+    model = model or tiny_model()
+    cfg = PipelineConfig(method=method, uncertainty=uncertainty, **kw)
+    return OnlinePipeline(cfg, _network(method, model), recon or tiny_recon(), clusterer=tiny_clusterer())
+
+
+def _run(pipe: OnlinePipeline, seq, frames=None):
+    pipe.labeler = seq.labeler
+    pipe.reset()
+    recs = []
+    for i in range(frames or len(seq.frames)):
+        fr = seq.frames.frame(i)
+        recs.append(pipe.process(fr.depth, fr.color, seq.frames.intrinsic, seq.frames.pose(i), i))
+    return recs
+
+
+def _check_common(pipe, recs):
+    voxels = [r.num_voxels for r in recs]
+    assert voxels == sorted(voxels) and voxels[-1] > 100
+    for r in recs:
+        assert set(r.timings) <= set(STAGES)
+        assert {"tsdf", "network", "clustering", "fusion", "semantic"} <= set(r.timings)
+        assert all(v >= 0 for v in r.timings.values())
+        assert 0 < r.num_updated <= r.num_voxels
+    pred = pipe.predictions()
+    n = len(pipe.scene)
+    assert pred.semantic.shape == (n,) and pred.instance.shape == (n,)
+    assert pred.num_unpredicted == 0
+    assert ((pred.semantic >= 0) & (pred.semantic < 20)).all()
+    assert set(np.unique(pred.instance[pred.instance > 0])) <= set(pred.instance_ids.tolist())
+    assert len(pred.instance_ids) == len(pred.instance_labels) == len(pred.instance_scores)
+    assert np.isfinite(pred.instance_scores).all()
+    # ground truth was transferred from the mesh
+    assert (pred.gt_semantic != -100).mean() > 0.5
+    assert (pred.gt_instance > 0).any()
+    # every voxel got an uncertainty
+    assert not np.isnan(pipe.uncertainty).any()
+    return pred
+
+
+@pytest.mark.parametrize("method", PLAIN)
+def test_plain_methods_end_to_end(seq, method):
+    pipe = _pipeline(method)
+    recs = _run(pipe, seq)
+    _check_common(pipe, recs)
+    if method == "full":
+        assert all(r.num_input == r.num_voxels == r.num_updated for r in recs)
+        # instances are re-clustered from scratch every frame
+        assert pipe.instance_fusion.num_voxels <= recs[-1].num_voxels
+    elif method == "frustum":
+        last = seq.frames.pose(len(seq.frames) - 1)
+        inside = frustum_mask(pipe.scene.centres, seq.frames.intrinsic, last, seq.frames.width,
+                              seq.frames.height, pipe.recon_config.depth_min, pipe.recon_config.depth_max)
+        assert recs[-1].num_input >= int(inside.sum()) > 0
+        assert recs[-1].num_input < recs[-1].num_voxels
+    else:
+        assert any(r.num_input < r.num_voxels for r in recs[1:])
+        assert all(r.num_input >= r.num_changed for r in recs)
+
+
+def test_blocks_are_inferred_on_their_own(seq):
+    pipe = _pipeline("blocks", block_size=8, keep_features=True)
+    _run(pipe, seq, frames=5)
+    assert pipe.semantic_fusion.mode == "latest"
+    # every block was last inferred alone with the voxels' current features: its stored
+    # outputs equal a forward of that block by itself
+    grid = pipe.scene.grid.astype(np.int64)
+    blk = np.floor_divide(grid, 8)
+    _, inv = np.unique(blk, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    checked = 0
+    for b in np.argsort(-np.bincount(inv))[:3]:
+        rows = torch.from_numpy(np.flatnonzero(inv == b))
+        local = torch.from_numpy(grid[rows.numpy()] - blk[rows.numpy()] * 8).to(torch.int32)
+        coords = torch.cat([torch.zeros(len(rows), 1, dtype=torch.int32), local], 1)
+        out, order = pipe.network.forward(coords, pipe.scene.features(rows))
+        stored = torch.from_numpy(pipe._logit.view[rows[order].numpy()])
+        assert torch.allclose(stored, out.logits, atol=1e-5)
+        checked += 1
+    assert checked == 3
+
+
+@pytest.mark.parametrize("method", INCREMENTAL)
+@pytest.mark.parametrize("uncertainty", [False, True])
+def test_incremental_methods_end_to_end(seq, method, uncertainty):
+    pipe = _pipeline(method, uncertainty, refresh_every=3)
+    recs = _run(pipe, seq)
+    _check_common(pipe, recs)
+    assert recs[0].num_input == recs[0].num_voxels  # first frame: full forward
+    assert [r.refreshed for r in recs] == [False, False, True, False, False, True, False, False]
+    for r in recs[1:]:
+        assert r.num_input == r.num_changed - r.num_dropped + r.num_added
+        if not uncertainty:
+            assert r.num_dropped == r.num_added == 0
+    if method != "exact":
+        assert all(r.num_updated == r.num_input for r in recs[1:] if not r.refreshed or r.num_input)
+    # drift is measured just before each refresh and on the frame after it
+    kinds = {r.index: set(r.drift) for r in recs if r.drift}
+    assert kinds == {2: {"before_refresh"}, 3: {"after_refresh"}, 5: {"before_refresh"}, 6: {"after_refresh"}}
+    for r in recs:
+        for err in r.drift.values():
+            assert set(err) == {"all", "updated", "network"}
+            assert err["network"]["mse"] >= 0
+
+
+def test_exact_mode_matches_full_forward_every_frame(seq):
+    # every colour / tsdf change is reported, so the network sees exactly the TSDF features
+    recon = tiny_recon(color_threshold=0.0, tsdf_threshold=0.0)
+    pipe = _pipeline("exact", recon=recon, refresh_every=0, drift_every=1)
+    recs = _run(pipe, seq, frames=5)
+    for r in recs[1:]:
+        err = r.drift["periodic"]
+        assert err["all"]["max_abs"] < 1e-4, err
+        assert err["all"]["changed_argmax"] == 0.0
+        assert err["network"]["max_abs"] < 1e-4  # the network's own estimate at every site
+
+
+def test_ins_error_is_reset_by_refresh_outputs(seq):
+    pipe = _pipeline("ins", refresh_every=4, use_refresh_outputs=True, drift_every=1)
+    recs = _run(pipe, seq, frames=6)
+    r = recs[3]
+    assert r.refreshed and r.num_updated == r.num_voxels
+    # the stored outputs are the refresh's full forward: no error on that frame
+    assert r.drift["periodic"]["all"]["max_abs"] < 1e-4
+
+
+def test_uncertainty_selection_feeds_fewer_points_when_confident(seq):
+    # theta = 1: every predicted voxel counts as confident, only new voxels are input
+    pipe = _pipeline("ins", uncertainty=True, theta=1.0, refresh_every=0)
+    recs = _run(pipe, seq)
+    for r in recs[1:]:
+        assert r.num_input == r.num_new and r.num_added == 0
+    # theta = 0: every stored voxel is uncertain; all voxels around the frustum join
+    pipe = _pipeline("ins", uncertainty=True, theta=0.0, refresh_every=0)
+    recs0 = _run(pipe, seq)
+    assert sum(r.num_added for r in recs0) > 0
+    assert sum(r.num_input for r in recs0[1:]) > sum(r.num_input for r in recs[1:])
+
+
+def test_bad_frames_raise_without_touching_state(seq):
+    pipe = _pipeline("full")
+    _run(pipe, seq, frames=2)
+    n, frames = len(pipe.scene), pipe.frames
+    fr = seq.frames.frame(2)
+    k, pose = seq.frames.intrinsic, seq.frames.pose(2)
+    with pytest.raises(ValueError, match="no valid depth"):
+        pipe.process(np.zeros_like(fr.depth), fr.color, k, pose, 2, where="tiny frame 2")
+    bad = pose.copy()
+    bad[0, 3] = math.nan
+    with pytest.raises(ValueError, match="tiny frame 2: pose"):
+        pipe.process(fr.depth, fr.color, k, bad, 2, where="tiny frame 2")
+    assert len(pipe.scene) == n and pipe.frames == frames and pipe.recon.num_frames == 2
+
+
+def test_state_memory_grows_only_with_voxels(seq):
+    pipe = _pipeline("ins", uncertainty=True, refresh_every=0)
+    _run(pipe, seq, frames=3)
+    fr, pose = seq.frames.frame(2), seq.frames.pose(2)
+    sizes = []
+    for i in range(4):  # the same view again: no new voxels
+        r = pipe.process(fr.depth, fr.color, seq.frames.intrinsic, pose, 3 + i)
+        sizes.append((r.num_voxels, pipe.nbytes()))
+    assert len({s for s in sizes}) == 1
+
+
+def test_method_and_network_must_agree():
+    with pytest.raises(ValueError, match="needs an IncrementalNetwork"):
+        OnlinePipeline(PipelineConfig(method="ins"), PlainNetwork(tiny_model()), tiny_recon())
+    with pytest.raises(ValueError, match="method must be one of"):
+        PipelineConfig(method="nope")
+    with pytest.raises(ValueError, match="give 4 channels but the network expects 3"):
+        OnlinePipeline(PipelineConfig(method="full"), PlainNetwork(tiny_model()), tiny_recon(),
+                       feature_names=("color", "tsdf"))
+    with pytest.raises(ValueError, match="not available online"):
+        OnlinePipeline(PipelineConfig(method="full"), PlainNetwork(tiny_model()), tiny_recon(),
+                       feature_names=("normal",))
+
+
+def test_voxel_scene_rows_are_stable_and_features_follow_changes():
+    from insconv.online.voxels import VoxelScene
+
+    s = VoxelScene(0.05, ("color", "tsdf"))
+    g = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0]], np.int32)
+    c = np.array([[0, 0, 0], [255, 255, 255], [255, 0, 0]], np.uint8)
+    rows, new = s.apply(g, c, np.array([0.1, -0.2, 0.0], np.float32), np.array([1, 0, 2]), np.array([0, 0, 5]))
+    assert rows.tolist() == [0, 1, 2] and new.all()
+    # an update of voxel 2 plus a new voxel: the old row is reused, the new one appended
+    rows, new = s.apply(np.array([[5, 5, 5], [0, 2, 0]], np.int32), np.array([[10, 10, 10], [0, 255, 0]], np.uint8),
+                        np.array([0.5, 0.3], np.float32), np.array([3, 9]), np.array([7, 9]))
+    assert rows.tolist() == [3, 2] and new.tolist() == [True, False]
+    f = s.features()
+    assert f.shape == (4, 4)
+    assert torch.allclose(f[2], torch.tensor([-1.0, 1.0, -1.0, 0.3]))
+    assert torch.allclose(f[1], torch.tensor([1.0, 1.0, 1.0, -0.2]))
+    # ground truth is kept from a voxel's first appearance
+    assert s.gt_semantic.tolist() == [1, 0, 2, 3] and s.gt_instance.tolist() == [0, 0, 5, 7]
+    assert s.rows_of_coords(torch.tensor([[0, 5, 5, 5], [3, 0, 2, 0], [0, 9, 9, 9]], dtype=torch.int32)).tolist() == [3, 2, -1]
+    assert np.allclose(s.centres[3], [0.25, 0.25, 0.25])

@@ -1,0 +1,168 @@
+"""The online runner: one command over a tiny ScanNet-layout data set, outputs, bad input."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from online.onlinekit import SCENE, write_tiny_dataset
+
+from insconv.data.scannet import read_ply, read_scannet_mesh
+from insconv.metrics.submission import read_instance_submission, read_semantic_submission
+from insconv.online.runner import SkippedFrameWarning, parse_method
+from insconv.tasks.online import CONF_DIR, run
+
+ALL_METHODS = ["full", "frustum", "blocks", "ins", "ins+unc", "ins_np", "ins_np+unc", "exact", "exact+unc"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def _cfg(root: Path, out: Path, methods, *extra: str):
+    overrides = [
+        f"data.root={root}",
+        f"out_dir={out}",
+        "online.methods=[" + ",".join(methods) + "]",
+        "+model._target_=insconv.models.InsConvNet",
+        "+model.in_channels=3", "+model.m=4", "+model.levels=3", "+model.reps=1", "+model.embed_dim=4",
+        "online.reconstruction.voxel_size=0.1",
+        "online.clustering.min_size=3",
+        "online.clustering.embed_threshold=1.0",
+        "online.eval.every=2",
+        "online.eval.min_region_size=3",
+        "online.pipeline.refresh_every=3",
+        "online.outputs.progress=false",
+        *extra,
+    ]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose(config_name="online", overrides=overrides)
+
+
+def test_every_method_in_one_run_writes_all_outputs(tmp_path):
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=6)
+    out = tmp_path / "out"
+    summary = run(_cfg(root, out, ALL_METHODS, "online.outputs.submission=true", "online.outputs.save_every=3"))
+    assert set(summary["methods"]) == set(ALL_METHODS)
+    assert summary["primary"] is not None
+
+    data = json.loads((out / "metrics.json").read_text())
+    for label in ALL_METHODS:
+        m = data["methods"][label]
+        assert 0 <= m["metrics"]["miou"] <= 100
+        assert set(m["metrics"]["iou"]) >= {"wall", "floor", "table"}
+        assert m["timing"]["frames"] == 6 and m["timing"]["fps"] > 0
+        assert m["skipped"] == 0
+        assert [p["processed"] for p in m["curve"]] == [2, 4, 6]
+        for key in ("ap", "ap50", "ap25"):
+            assert key in m["metrics"]
+        tag = label.replace("+", "_")
+        for kind in ("semantic", "instance"):
+            ply = read_ply(out / "ply" / tag / f"{SCENE}_{kind}.ply")
+            assert len(ply.elements["vertex"]["x"]) == m["sequences"][0]["memory"][-1]["voxels"]
+        frames = sorted((out / "frames" / SCENE).glob("*.npz"))
+        assert [f.name for f in frames] == ["000002.npz", "000005.npz"]
+    incremental = [lab for lab in ALL_METHODS if parse_method(lab)[0] in ("ins", "ins_np", "exact")]
+    for label in incremental:
+        kinds = [d["kind"] for d in data["methods"][label]["drift"]]
+        assert kinds == ["before_refresh", "after_refresh", "before_refresh"]
+        assert data["methods"][label]["timing"]["refreshes"] == 2
+
+    report = (out / "report.md").read_text()
+    assert "Table 3" in report and "ins_np+unc" in report and "Skipped frames: 0" in report
+    assert (out / "curves.png").stat().st_size > 0 and (out / "timing.png").stat().st_size > 0
+
+    # the submission files read back with the official format's readers
+    nv = len(read_scannet_mesh(root / "scans" / SCENE).vertices)
+    sub = out / "submission" / "ins_np_unc"
+    sem = read_semantic_submission(sub / "semantic" / f"{SCENE}.txt", num_vertices=nv)
+    assert sem.shape == (nv,) and ((sem >= 0) & (sem < 20)).all()
+    masks, labels, scores = read_instance_submission(sub / "instance" / f"{SCENE}.txt", num_vertices=nv)
+    assert masks.shape[1] == nv and len(labels) == len(scores) == masks.shape[0]
+    assert np.isfinite(scores).all()
+
+
+def test_exported_artifact_serves_incremental_and_plain_methods(tmp_path):
+    from online.onlinekit import tiny_model
+
+    from insconv.incremental.artifact import write_artifact
+
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=4)
+    art = tmp_path / "artifact"
+    art.mkdir()
+    write_artifact(art, tiny_model(), {}, {"mode": "ins_np", "up_rule": "restrict"})
+    out = tmp_path / "out"
+    cfg = _cfg(root, out, ["ins_np+unc", "exact", "full"], f"artifact={art}",
+               "online.pipeline.drift_every=1")
+    summary = run(cfg)
+    for label in ("ins_np+unc", "exact", "full"):
+        assert summary["methods"][label]["timing"]["frames"] == 4
+    # exact (from the artifact) agrees with the plain network built from the same artifact
+    drift = summary["methods"]["exact"]["drift"]
+    assert drift and all(d["network"]["max_abs"] < 1e-4 for d in drift)
+
+
+def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
+    root = tmp_path / "ds"
+    scan = write_tiny_dataset(root, n=6)
+    (scan / "depth" / "1.png").unlink()  # missing frame file
+    pose = np.loadtxt(scan / "pose" / "2.txt")
+    pose[0, 0] = math.nan  # non-finite pose
+    np.savetxt(scan / "pose" / "2.txt", pose)
+    from PIL import Image
+
+    Image.fromarray(np.zeros((60, 80), np.uint16)).save(scan / "depth" / "4.png")  # no valid depth
+    out = tmp_path / "out"
+    with pytest.warns(SkippedFrameWarning) as rec:
+        summary = run(_cfg(root, out, ["ins_np+unc", "full"]))
+    msgs = [str(w.message) for w in rec]
+    assert any("frame 1" in m and "1.png" in m for m in msgs)
+    assert any("frame 2" in m and "pose" in m for m in msgs)
+    assert any("frame 4" in m and "no valid depth" in m for m in msgs)
+    for label in ("ins_np+unc", "full"):
+        m = summary["methods"][label]
+        assert m["skipped"] == 3
+        seq = m["sequences"][0]
+        assert [s["frame"] for s in seq["skipped_frames"]] == [1, 2, 4]
+        assert seq["processed"] == 3 and seq["final"]["miou"] is not None
+    assert "Skipped frames: 6" in (out / "report.md").read_text()
+
+
+def test_missing_data_root_and_bad_method_fail_clearly(tmp_path):
+    with pytest.raises(ValueError, match="missing data set folder"):
+        run(_cfg(tmp_path / "nothing", tmp_path / "out", ["full"]))
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=2)
+    with pytest.raises(ValueError, match="unknown online method 'frustum\\+unc'"):
+        run(_cfg(root, tmp_path / "out", ["frustum+unc"]))
+
+
+def test_ablation_writes_results_with_all_tables(tmp_path):
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=5)
+    results = tmp_path / "docs" / "RESULTS.md"
+    cfg = _cfg(
+        root, tmp_path / "out", ["ins_np+unc"], "mode=ablation", f"online.ablation.results={results}",
+        "+online.ablation.no_consistency.model._target_=insconv.models.InsConvNet",
+        "+online.ablation.no_consistency.model.m=4", "+online.ablation.no_consistency.model.levels=3",
+        "+online.ablation.no_consistency.model.reps=1", "+online.ablation.no_consistency.model.embed_dim=4",
+    )
+    summary = run(cfg)
+    assert set(summary["main"]) == {"frustum", "ins", "ins_np", "exact", "full", "blocks", "ins_np+unc"}
+    assert set(summary["no_consistency"]) == {"ins_np+unc"}
+    # Table 5: one error measurement per frame after the first, for ins and ins_np
+    assert [r[0] for r in summary["table5"]] == ["w/o neighbor prop. (ins)", "ours (ins_np)"]
+    assert all(r[4] == 4 for r in summary["table5"])
+    text = results.read_text()
+    for heading in ("Table 4", "Table 5", "Table 6", "Table 7", "Accuracy vs frames integrated"):
+        assert heading in text
+    assert "Not run" not in text
+    assert (results.parent / "figures" / "online_curves.png").stat().st_size > 0
+    assert (results.parent / "figures" / "online_timing.png").stat().st_size > 0
+    assert json.loads((tmp_path / "out" / "ablation.json").read_text())["table5"]

@@ -1,0 +1,87 @@
+"""Every config group option composes; the cheap objects instantiate from their _target_."""
+
+from importlib.util import find_spec
+from pathlib import Path
+
+import pytest
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+from trainkit import CONF_DIR, compose_train
+
+from insconv.tasks._hydra import instantiate_group
+
+CONF = Path(CONF_DIR)
+
+
+def _options(group):
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+def _base(tmp_path):
+    return [f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/out", f"hydra.run.dir={tmp_path}/out"]
+
+
+def test_defaults_are_the_main_job(tmp_path):
+    cfg = compose_train(_base(tmp_path))
+    assert cfg.data.dataset == "synthetic" and cfg.data.voxel_size == 0.05
+    assert cfg.model.m == 16 and cfg.trainer.accelerator == "cpu" and cfg.trainer.devices == 1
+    assert cfg.logger.wandb.offline is True  # works without an account
+    assert cfg.callbacks.model_checkpoint.save_last is True
+    assert cfg.callbacks.model_checkpoint.monitor == cfg.optimized_metric == "val/miou"
+    assert str(cfg.data.root).startswith(str(tmp_path))
+
+
+@pytest.mark.parametrize("group", ["data", "model", "loss", "trainer", "callbacks", "logger", "experiment", "debug"])
+def test_every_option_composes(tmp_path, group):
+    for opt in _options(group):
+        cfg = compose_train(_base(tmp_path) + [f"{group}={opt}"])
+        OmegaConf.to_container(cfg.data, resolve=True)
+        OmegaConf.to_container(cfg.model, resolve=True)
+
+
+def test_model_loss_data_instantiate_with_primitive_hparams(tmp_path):
+    for model in _options("model"):
+        cfg = compose_train(_base(tmp_path) + [f"model={model}", "model/scheduler=onecycle", "model/optimizer=adam"])
+        mod = instantiate(cfg.model, in_channels=3, loss=OmegaConf.to_container(cfg.loss, resolve=True))
+        assert mod.hparams.m == cfg.model.m and isinstance(mod.hparams.optimizer, dict)
+        assert mod.hparams.scheduler["_target_"].endswith("one_cycle")
+    dm = instantiate(compose_train(_base(tmp_path) + ["data.features=[color,normal]"]).data)
+    assert dm.in_channels == 6 and dm.builder.num_partial == 2
+
+
+def test_callbacks_and_loggers_instantiate(tmp_path):
+    cfg = compose_train(_base(tmp_path) + ["callbacks=early_stopping", "logger=many"])
+    names = {type(c).__name__ for c in instantiate_group(cfg.callbacks, "callbacks")}
+    assert names == {"ModelCheckpoint", "LearningRateMonitor", "TQDMProgressBar", "EarlyStopping"}
+    loggers = {type(lg).__name__ for lg in instantiate_group(cfg.logger, "logger")}
+    assert loggers == {"CSVLogger", "TensorBoardLogger", "WandbLogger"}
+    with pytest.raises(ValueError, match="_target_"):
+        instantiate_group(OmegaConf.create({"x": {"a": 1}}), "callbacks")
+
+
+def test_trainer_kinds(tmp_path):
+    sim = compose_train(_base(tmp_path) + ["trainer=ddp_sim"]).trainer
+    assert sim.strategy == "ddp_spawn" and sim.devices == 2 and sim.accelerator == "cpu"
+    ddp = compose_train(_base(tmp_path) + ["trainer=ddp"]).trainer
+    assert ddp.strategy == "ddp" and ddp.sync_batchnorm is True
+
+
+@pytest.mark.skipif(find_spec("hydra_plugins.hydra_optuna_sweeper") is None, reason="hydra-optuna-sweeper not installed")
+def test_optuna_search_config(tmp_path):
+    cfg = compose_train(_base(tmp_path) + ["hparams_search=optuna"])
+    assert cfg.hydra.sweeper.direction == "maximize" and "model.optimizer.lr" in cfg.hydra.sweeper.params
+
+
+@pytest.mark.skipif(find_spec("hydra_plugins.hydra_submitit_launcher") is None, reason="hydra-submitit-launcher not installed")
+def test_slurm_launcher_config(tmp_path):
+    cfg = compose_train(_base(tmp_path) + ["hydra/launcher=slurm", "hydra.launcher.partition=gpu"])
+    assert cfg.hydra.launcher._target_.endswith("SlurmLauncher") and cfg.hydra.launcher.partition == "gpu"
+    assert cfg.hydra.launcher.gpus_per_node == 1
+
+
+def test_eval_config_composes_and_dispatches_online(tmp_path):
+    cfg = compose_train(_base(tmp_path) + ["ckpt_path=x.ckpt", "levels=[0.5]"], config_name="eval")
+    assert cfg.mode == "offline" and cfg.split == "val" and list(cfg.levels) == [0.5]
+    assert cfg.clustering._target_.endswith("InstanceClusterer") and cfg.data.seed == cfg.seed
+    online = compose_train([], config_name="online")  # eval.py --config-name online -> tasks.online.run
+    assert online.mode in ("online", "ablation")
