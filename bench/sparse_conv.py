@@ -10,6 +10,8 @@ tables and the targets of issue 2.
 
     .venv/bin/python bench/sparse_conv.py            # full run (a few minutes)
     .venv/bin/python bench/sparse_conv.py --quick    # smoke run (3 rounds, C = 32)
+    .venv/bin/python bench/sparse_conv.py --threads 1 --clock cpu   # 1 thread, CPU time:
+        # robust against other processes sharing the cores (wall-clock 2-thread timings are not)
 """
 
 from __future__ import annotations
@@ -92,9 +94,10 @@ def room_tensor(channels: int = 1, seed: int = 0) -> tuple[SparseTensor, int]:
 class Rounds:
     """Interleaved timing: every case runs once per round; medians over the kept rounds."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
         self.cases: list[tuple[str, Callable[[], object], int]] = []
         self.times: dict[str, list[float]] = {}
+        self.clock = clock
 
     def add(self, name: str, fn: Callable[[], object], threads: int) -> None:
         self.cases.append((name, fn, threads))
@@ -104,9 +107,9 @@ class Rounds:
         for r in range(warmup + rounds):
             for name, fn, threads in self.cases:
                 torch.set_num_threads(threads)
-                t0 = time.perf_counter()
+                t0 = self.clock()
                 fn()
-                dt = time.perf_counter() - t0
+                dt = self.clock() - t0
                 if r >= warmup:
                     self.times[name].append(dt)
 
@@ -133,6 +136,9 @@ def main() -> None:
     ap.add_argument("--no-spconv", action="store_true", help="skip the spconv columns")
     ap.add_argument("--quick", action="store_true", help="smoke run: 3 rounds, 1 warm-up, C = 32")
     ap.add_argument("--profile", action="store_true", help="also print a per-op profile at C = 64")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="wall time (default) or process CPU time; CPU time is meaningful at 1 "
+                         "thread only and resists other processes on the machine (use with --threads 1)")
     args = ap.parse_args()
     if args.quick:
         args.rounds, args.warmup, args.channels = 3, 1, [32]
@@ -153,7 +159,9 @@ def main() -> None:
     chans = sorted(set(args.channels))
     sp, sp_err = (None, "skipped (--no-spconv)") if args.no_spconv else _spconv()
     sp_notes: set[str] = set()
-    rounds = Rounds()
+    if args.clock == "cpu" and nt != 1:
+        ap.error("--clock cpu needs --threads 1 (CPU time sums all threads, spin waits included)")
+    rounds = Rounds(time.process_time if args.clock == "cpu" else time.perf_counter)
     gen = torch.Generator().manual_seed(1)
 
     # dense GEMM throughput: the denominators of "share of peak"
@@ -338,7 +346,7 @@ def main() -> None:
           f"{', spconv ' + _version('spconv') if sp is not None else ''}")
     print(f"- room: {n_points} surface samples -> {n} voxels at {VOXEL * 100:.0f} cm; SSC 3^3 pairs "
           f"{pairs} ({pairs / n:.2f} per voxel incl. itself); stride-2: {len(parents)} parents")
-    print(f"- {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, medians; load "
+    print(f"- {args.clock} clock; {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, medians; load "
           f"average {load0[0]:.2f} at start, {load1[0]:.2f} at end")
     print("- dense GEMM (4096x2048 @ 2048x2048) in the same rounds: "
           + ", ".join(f"{t} thr fp32 {peak[t] / 1e9:.0f} / bf16 {peak16[t] / 1e9:.0f} GFLOP/s" for t in tcounts))
@@ -390,7 +398,8 @@ def main() -> None:
         print(f"- fwd+bwd <= 3x fwd: {fwb / f32:.2f}x -> {'met' if fwb <= 3 * f32 else 'MISSED'}")
 
     if args.profile and 64 in data:
-        _profile(data[64], kmap, nt)
+        for t in tcounts:
+            _profile(data[64], kmap, t)
 
 
 def _cpu_name() -> str:

@@ -5,7 +5,8 @@
 
 For the scene: <out>/<scene>_{rgb,semantic,instance}.ply (reconstructed voxels at --level, or
 mesh vertices with --source mesh), <out>/<scene>_frames.png (RGB / depth / semantic / instance
-of --frames evenly spaced frames) and <out>/<scene>_top.png (top view, RGB and semantic).
+of --frames evenly spaced frames) and <out>/<scene>_top.png (top view, RGB and semantic);
+--overview PATH writes only the frames + top view picture (docs/DATA.md uses it).
 """
 
 from __future__ import annotations
@@ -86,6 +87,23 @@ def top_view(scene, out: Path, dpi: int = 80) -> Path:
     return _shrink_png(out)
 
 
+def overview(scan_dir: Path, scene, out: Path, n: int = 3) -> Path:
+    """One PNG: the frame contact sheet above the top view (for docs/DATA.md)."""
+    import tempfile
+
+    from PIL import Image
+
+    with tempfile.TemporaryDirectory() as tmp:
+        a = Image.open(contact_sheet(scan_dir, Path(tmp) / "a.png", n)).convert("RGB")
+        b = Image.open(top_view(scene, Path(tmp) / "b.png")).convert("RGB")
+        w = max(a.width, b.width)
+        canvas = Image.new("RGB", (w, a.height + b.height), "white")
+        canvas.paste(a, ((w - a.width) // 2, 0))
+        canvas.paste(b, ((w - b.width) // 2, a.height))
+        canvas.save(out)
+    return _shrink_png(out)
+
+
 def _shrink_png(path: Path) -> Path:
     from PIL import Image
 
@@ -108,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--level", type=float, default=1.0, help="completeness level for --source recon")
     p.add_argument("--frames", type=int, default=4, help="frames in the contact sheet (%(default)s)")
     p.add_argument("--stats", action="store_true", help="print the statistics table only")
+    p.add_argument("--overview", default=None, help="only write the frames + top view picture to this PNG")
     a = p.parse_args(argv)
     root = Path(a.root)
     cache_root = Path(a.cache) if a.cache else root / "cache"
@@ -123,12 +142,15 @@ def main(argv: list[str] | None = None) -> int:
     if name not in names:
         print(f"scene {name!r} is not cached under {cache_root}", file=sys.stderr)
         return 1
+    scene = cache.scene(name) if a.source == "mesh" else cache.partial(name, a.level)
+    scan = root / "scans" / name
+    if a.overview:
+        print(overview(scan, scene, Path(a.overview), a.frames))
+        return 0
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    scene = cache.scene(name) if a.source == "mesh" else cache.partial(name, a.level)
     for mode in ("rgb", "semantic", "instance"):
         print(write_scene_ply(out / f"{name}_{mode}.ply", scene, mode))
-    scan = root / "scans" / name
     if (scan / "pose").is_dir():
         print(contact_sheet(scan, out / f"{name}_frames.png", a.frames))
     if scene.voxel_size is not None:

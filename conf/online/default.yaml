@@ -49,6 +49,7 @@ semantic_fusion:
   max_weight: null
 
 eval:
+  labels: true                 # ground truth from the labelled mesh (false: unlabelled scans)
   every: 10                    # per-frame metrics every k frames (0 = final scene only)
   min_region_size: 10          # smallest evaluated instance (voxels)
 

@@ -465,8 +465,10 @@ def statistics_table(stats: dict[str, Any]) -> str:
         fr = np.array([r["frames"] for r in rows], float)
         nm = np.array([r.get("new_median", np.nan) for r in rows], float)
         n9 = np.array([r.get("new_p90", np.nan) for r in rows], float)
+        ch = np.array([r.get("changed_median", np.nan) for r in rows], float)
+        mean = (lambda a: np.nanmean(a) if np.isfinite(a).any() else np.nan)  # noqa: E731
         out.append(f"| **all {len(rows)} (mean)** | {np.mean([r['points'] for r in rows]):.0f} | {vox.mean():.0f} | "
-                   f"{fr.mean():.0f} | {np.nanmean(nm):.0f} | {np.nanmean(n9):.0f} | |")  # fmt: skip
+                   f"{fr.mean():.0f} | {mean(nm):.0f} | {mean(n9):.0f} | {mean(ch):.0f} |")  # fmt: skip
     hist = stats["class_voxels"]
     total = max(int(hist.sum()) + stats["ignored"], 1)
     out += ["", "| class | voxels | share |", "|---|---:|---:|"]

@@ -74,7 +74,8 @@ def dataset_sequences(
         scenes: restrict to these scene names (in this order).
         frame_step, max_frames: frame subsampling (see :class:`insconv.data.scannet.ScanNetFrames`).
         label_tolerance: maximum voxel-to-mesh distance (m) for ground-truth label transfer.
-        labels: read the labelled mesh (False for unlabelled test scans).
+        labels: transfer ground truth from the labelled mesh; False for unlabelled scans (the
+            mesh, when present, is still read for the submission export).
 
     Raises ``ValueError`` (naming the folder) for a missing root, split file or scan folder.
     """
@@ -91,6 +92,11 @@ def dataset_sequences(
             mesh = ds.mesh(name)
             labeler = mesh.labeler(label_tolerance)
             vertices = mesh.vertices
+        else:
+            try:
+                vertices = ds.mesh(name, labels=False).vertices
+            except ValueError:  # exported frames without a mesh: no submission export
+                vertices = None
         yield SequenceInput(name, frames, labeler, vertices)
 
 

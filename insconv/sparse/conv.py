@@ -27,7 +27,7 @@ offset), so no result depends on the order of atomic adds on CUDA.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -85,6 +85,23 @@ class _Plan:
     left_out: Tensor  # ... their output as position among the remaining rows ...
     left_out_rows: Tensor  # ... and as output row of the map
     left_slices: list[tuple[int, int, int]]  # (weight offset, start, end)
+    _chunk_cache: dict = field(default_factory=dict, repr=False)
+
+    def chunks(self, gi: int, step: int) -> list[tuple[Tensor, int, int, Tensor | None]]:
+        """Chunks of group ``gi`` at ``step`` rows: (gather index, first plan row, rows,
+        output rows of the map or None). Cached: the hot loops only slice buffers."""
+        key = (gi, step)
+        out = self._chunk_cache.get(key)
+        if out is None:
+            g = self.groups[gi]
+            out = []
+            for a in range(0, g.rows, step):
+                r = min(step, g.rows - a)
+                lo, first = g.gidx_start + a * g.s, g.row_start + a
+                rows = None if self.rows is None else self.rows[first : first + r]
+                out.append((self.gidx[lo : lo + r * g.s], first, r, rows))
+            self._chunk_cache[key] = out
+        return out
 
     def mirrored(self) -> _Plan:
         """The plan of the transposed map of a symmetric (full submanifold) map.
@@ -192,6 +209,10 @@ def _mm(a: Tensor, b: Tensor, out: Tensor, accumulate: bool = False) -> None:
     in fp32. ``out`` may be wider than ``a`` / ``b`` (fp32 accumulation of bf16 products).
     """
     rows, kdim, cols = a.shape[0], a.shape[1], b.shape[1]
+    if (not accumulate and kdim <= CPU_MAX_REDUCTION and rows >= 16 and cols >= 2
+            and a.dtype in (torch.float32, torch.float64) and out.dtype == a.dtype):
+        torch.mm(a, b, out=out)  # the common case: one call
+        return
     if kdim == 0 or rows == 0:
         if not accumulate:
             out.zero_()
@@ -274,28 +295,29 @@ def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
         outp = None
     else:
         outp = _plan_order_buffer(plan.n_out, cout, dt, dev)
+    half_cpu = _is_half(dt) and dev.type == "cpu"
     gbuf = None
-    for g in plan.groups:
+    for gi, g in enumerate(plan.groups):
         width = g.s * cin
         wg = weight.index_select(0, g.offsets).reshape(width, cout)
         step = _chunk_rows(width, dt, dev)
         span = min(step, g.rows)
-        if _is_half(dt) and dev.type == "cpu":  # half GEMMs run on whole multiples of 64 rows
+        if half_cpu:  # half GEMMs run on whole multiples of 64 rows
             span += -span % CPU_HALF_ROW_MULTIPLE
         if gbuf is None or gbuf.numel() < span * width:
             gbuf = torch.zeros(span * width, dtype=dt, device=dev)
-        for a in range(0, g.rows, step):
-            r = min(step, g.rows - a)
-            lo = g.gidx_start + a * g.s
-            torch.index_select(feats, 0, plan.gidx[lo : lo + r * g.s], out=gbuf[: r * width].view(r * g.s, cin))
-            if _is_half(dt) and dev.type == "cpu" and r % CPU_HALF_ROW_MULTIPLE:
+        full = gbuf[: step * width] if step <= span else None
+        for idx, first, r, _ in plan.chunks(gi, step):
+            buf = full if r == step else gbuf[: r * width]
+            torch.index_select(feats, 0, idx, out=buf.view(r * g.s, cin))
+            if half_cpu and r % CPU_HALF_ROW_MULTIPLE:
                 # pad to whole row blocks; the extra rows hold stale (finite) data and are dropped
                 rp = r + (-r % CPU_HALF_ROW_MULTIPLE)
                 res = torch.empty(rp, cout, dtype=dt, device=dev)
                 _mm(gbuf[: rp * width].view(rp, width), wg, res)
-                outp[g.row_start + a : g.row_start + a + r] = res[:r]
+                outp[first : first + r] = res[:r]
             else:
-                _mm(gbuf[: r * width].view(r, width), wg, outp[g.row_start + a : g.row_start + a + r])
+                _mm(buf.view(r, width), wg, outp[first : first + r])
     if plan.dense_rows < plan.n_out:
         acc_dt = _acc_dtype(dt)
         n_left = plan.n_out - plan.dense_rows
@@ -342,7 +364,7 @@ def _backward(
     if need_dx and plan_t.rows is not None:
         outp = _plan_order_buffer(plan_t.n_out, cin, dt, dev)
     gbuf = xbuf = None
-    for g in plan_t.groups:
+    for gi, g in enumerate(plan_t.groups):
         width = g.s * cout
         wg = wt.index_select(0, g.offsets).reshape(width, cin) if need_dx else None
         stack = torch.zeros(width, cin, dtype=acc_dt, device=dev) if need_dw else None
@@ -354,11 +376,9 @@ def _backward(
             gbuf = torch.zeros(span * width, dtype=dt, device=dev)
         if need_dw and (xbuf is None or xbuf.numel() < span * cin):
             xbuf = torch.empty(span * cin, dtype=dt, device=dev)
-        for a in range(0, g.rows, step):
-            r = min(step, g.rows - a)
-            lo = g.gidx_start + a * g.s
-            rows = slice(g.row_start + a, g.row_start + a + r)
-            torch.index_select(grad_out, 0, plan_t.gidx[lo : lo + r * g.s], out=gbuf[: r * width].view(r * g.s, cout))
+        for idx, first, r, out_rows in plan_t.chunks(gi, step):
+            rows = slice(first, first + r)
+            torch.index_select(grad_out, 0, idx, out=gbuf[: r * width].view(r * g.s, cout))
             cols = gbuf[: r * width].view(r, width)
             if need_dx:
                 if half_cpu and r % CPU_HALF_ROW_MULTIPLE:
@@ -370,7 +390,7 @@ def _backward(
                     _mm(cols, wg, outp[rows])
             if need_dw:
                 xr = xbuf[: r * cin].view(r, cin)
-                torch.index_select(feats, 0, plan_t.rows[rows], out=xr)
+                torch.index_select(feats, 0, out_rows, out=xr)
                 ct, xa = (cols.t().float(), xr.float()) if _is_half(dt) else (cols.t(), xr)
                 _mm(ct, xa, stack, accumulate=True)  # [width, C_in] += im2col^T @ feats rows
         if need_dw:

@@ -100,7 +100,7 @@ def sequences_from_cfg(cfg: DictConfig, split: str | None = None, max_frames: in
         frame_step=frame_step or d.get("frame_step", 1),
         max_frames=max_frames if max_frames is not None else d.get("max_frames"),
         label_tolerance=d.get("label_tolerance", 0.1),
-        labels=cfg.online.eval.get("labels", True),
+        labels=bool(cfg.online.eval.labels),
     ))  # fmt: skip
 
 
