@@ -82,7 +82,7 @@ def test_export_plain_state_dict_infers_the_config(tmp_path, model, suffix):
     assert json.loads((tmp_path / "a" / "config.json").read_text())["model"] == model.config
     # an explicit model config that does not fit the weights
     with pytest.raises(ExportError, match="another model"):
-        export(_cfg(f"ckpt={p}", f"out_dir={tmp_path / 'b'}", "model=small"))
+        export(_cfg(f"ckpt={p}", f"out_dir={tmp_path / 'b'}", "model=m32"))
     assert not (tmp_path / "b").exists()
 
 
