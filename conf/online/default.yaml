@@ -65,6 +65,7 @@ ablation:                      # mode=ablation: paper Tables 4-7 on the syntheti
   max_frames: null
   frame_step: 1
   results: docs/RESULTS.md
+  note: null                   # a line for the results header (e.g. how the models were trained)
   no_consistency:              # Table 6: the model trained without the consistency loss
     artifact: null
     checkpoint: null

@@ -39,7 +39,7 @@ from insconv.data.reconstruct import (
 )
 from insconv.data.scene import FrameSequence, Scene
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # bump when the cache layout or the reconstruction changes
 META = "meta.json"
 _POINT_FILES = {"coord": "coords", "color": "colors", "normal": "normals", "segment20": "semantic", "instance": "instance"}
 _VOXEL_EXTRA = {"grid": "grid", "tsdf": "tsdf", "weight": "weight"}

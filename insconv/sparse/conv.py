@@ -78,7 +78,7 @@ class _Plan:
     kernel_volume: int
     groups: list[_Group]
     gidx: Tensor  # input row of each grouped pair, row-major im2col order
-    rows: Tensor | None  # int64: output row of each plan row (None: plan order = map order)
+    rows: Tensor | None  # output row of each plan row (None: plan order = map order)
     inv: Tensor | None  # plan row of each output row
     dense_rows: int  # plan rows [0, dense_rows) are grouped, the rest go per offset
     left_in: Tensor  # per-offset pairs of the remaining rows, CSR by offset ...
@@ -152,22 +152,27 @@ def _build_plan(kmap: KernelMap) -> _Plan:
     patterns, sizes = torch.unique_consecutive(sorted_pattern, return_counts=True)
     dense = (sizes >= MIN_GROUP_ROWS) & (patterns != 0)
     row_dense = torch.repeat_interleave(dense, sizes)
-    rows = torch.cat([order[row_dense], order[~row_dense]])
+    rows = torch.cat([order[row_dense], order[~row_dense]]).to(idt)
     dense_rows = int(row_dense.sum())
     flat_table = table.reshape(-1)
-    groups: list[_Group] = []
-    parts = []
-    row_start = gidx_start = 0
+    cdt = torch.int32 if kv * n_out < 2**31 else torch.int64
+    specs = []
     for pat, size in zip(patterns[dense].tolist(), sizes[dense].tolist()):
-        offs = [k for k in range(kv) if (pat >> k) & 1]
+        specs.append(([k for k in range(kv) if (pat >> k) & 1], size))
+    total = sum(size * len(offs) for offs, size in specs)
+    gidx = torch.empty(total, dtype=table.dtype, device=dev)
+    groups: list[_Group] = []
+    row_start = gidx_start = 0
+    for offs, size in specs:
         offsets = torch.tensor(offs, dtype=torch.int64, device=dev)
         # row-major im2col index: entry (r, j) is table[offs[j], rows[row_start + r]]
-        cells = rows[row_start : row_start + size, None] + offsets[None, :] * n_out
-        parts.append(flat_table.index_select(0, cells.view(-1)))
+        cells = rows[row_start : row_start + size, None].to(cdt) + (offsets * n_out).to(cdt)[None, :]
+        end = gidx_start + size * len(offs)
+        torch.index_select(flat_table, 0, cells.view(-1), out=gidx[gidx_start:end])
         groups.append(_Group(offsets, len(offs), row_start, size, gidx_start))
         row_start += size
-        gidx_start += size * len(offs)
-    gidx = torch.cat(parts).to(idt) if parts else table.new_zeros(0).to(idt)
+        gidx_start = end
+    gidx = gidx.to(idt)
     left_rows = rows[dense_rows:]
     tl = table.index_select(1, left_rows)  # [K, rest]
     ins, outs, counts = [], [], []
@@ -178,8 +183,8 @@ def _build_plan(kmap: KernelMap) -> _Plan:
         counts.append(o.numel())
     left_out = torch.cat(outs)
     inv = torch.empty_like(rows)
-    inv[rows] = torch.arange(n_out, device=dev)
-    return _Plan(kmap.n_in, n_out, kv, groups, gidx, rows, inv.to(idt), dense_rows,
+    inv[rows] = torch.arange(n_out, dtype=idt, device=dev)
+    return _Plan(kmap.n_in, n_out, kv, groups, gidx, rows, inv, dense_rows,
                  torch.cat(ins).to(idt), left_out, left_rows[left_out], _slices(counts))
 
 
@@ -247,9 +252,12 @@ def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _chunk_rows(width: int, dtype: torch.dtype, device: torch.device) -> int:
-    budget = CPU_CHUNK_BYTES if device.type == "cpu" else CUDA_CHUNK_BYTES
-    rows = max(16, budget // (max(width, 1) * dtype.itemsize))
-    if device.type == "cpu" and _is_half(dtype):
+    """Rows per chunk: the chunk fills the byte budget; on CPU the weight-gradient GEMM, whose
+    reduction runs over the chunk's rows, stays a single call."""
+    if device.type != "cpu":
+        return max(16, CUDA_CHUNK_BYTES // (max(width, 1) * dtype.itemsize))
+    rows = max(16, min(CPU_MAX_REDUCTION, CPU_CHUNK_BYTES // (max(width, 1) * dtype.itemsize)))
+    if _is_half(dtype):
         rows = max(CPU_HALF_ROW_MULTIPLE, rows - rows % CPU_HALF_ROW_MULTIPLE)
     return rows
 

@@ -197,6 +197,8 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         f"pipeline: theta {cfg.online.pipeline.theta}, refresh every {cfg.online.pipeline.refresh_every} frames, "
         f"alpha {cfg.online.instance_fusion.alpha}",
     ]
+    if ab.get("note"):
+        setup.insert(0, f"**{ab.note}**")
     out_dir = output_dir(cfg)
     spec = AblationSpec(pipeline_factory(cfg), seqs, settings_from_cfg(cfg, out_dir), out_dir,
                         Path(ab.results), no_consistency=no_cons, setup=setup, device=str(cfg.get("device") or "cpu"))

@@ -26,7 +26,7 @@ def test_defaults_are_the_main_job(tmp_path):
     assert cfg.data.dataset == "synthetic" and cfg.data.voxel_size == 0.05
     assert cfg.model.m == 16 and cfg.trainer.accelerator == "cpu" and cfg.trainer.devices == 1
     assert cfg.logger.wandb.offline is True  # works without an account
-    assert cfg.callbacks.model_checkpoint.save_last is True
+    assert cfg.callbacks.last_checkpoint.filename == "last" and cfg.callbacks.last_checkpoint.every_n_epochs == 1
     assert cfg.callbacks.model_checkpoint.monitor == cfg.optimized_metric == "val/miou"
     assert str(cfg.data.root).startswith(str(tmp_path))
 

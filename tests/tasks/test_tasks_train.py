@@ -165,3 +165,12 @@ def test_synthetic_path_builds_the_set_and_trains(tmp_path):
     assert (root / "dataset.json").is_file() and len(list((root / "cache").iterdir())) == 3
     summary = json.loads((tmp_path / "syn" / "run" / "train.json").read_text())
     assert summary["global_step"] == 2 and "val/miou_partial" in summary["metrics"]
+
+
+def test_last_checkpoint_follows_every_epoch_not_only_the_best(tiny_cache_dir, tmp_path):
+    # monitoring min(epoch) makes epoch 0 the best for good
+    _, out = _run(tmp_path, tiny_cache_dir, "trainer.max_epochs=3", "validate_best=false",
+                  "callbacks.model_checkpoint.monitor=epoch", "callbacks.model_checkpoint.mode=min")  # fmt: skip
+    last = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)
+    assert last["epoch"] == 2 and last["global_step"] == 12
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch_000.ckpt", "last.ckpt"]
