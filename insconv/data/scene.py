@@ -264,12 +264,3 @@ class InMemorySequence(FrameSequence):
         )
         return check_frame(fr, self.width, self.height, f"sequence {self.name!r} frame {i}")
 
-
-def scale_intrinsic(k: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Intrinsic of an image resized by (sx, sy), pixel-centre convention (u+0.5)*s-0.5."""
-    k = np.asarray(k, dtype=np.float64).copy()
-    k[0, 0] *= sx
-    k[1, 1] *= sy
-    k[0, 2] = (k[0, 2] + 0.5) * sx - 0.5
-    k[1, 2] = (k[1, 2] + 0.5) * sy - 0.5
-    return k
