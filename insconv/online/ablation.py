@@ -19,6 +19,7 @@ from __future__ import annotations
 import platform
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -27,12 +28,13 @@ import torch
 
 from insconv.online.pipeline import OnlinePipeline
 from insconv.online.report import md_table, plot_curves, plot_timing_bars, write_json
-from insconv.online.runner import MethodRun, RunSettings, SequenceInput, run_methods
+from insconv.online.runner import MethodRun, RunSettings, SequenceInput, parse_method, run_methods
 
 TABLE4 = ("frustum", "ins", "ins_np", "exact")
 EXTRA4 = ("full", "blocks")
 TABLE5 = ("ins", "ins_np")
 TABLE7 = ("ins_np", "ins_np+unc")
+NO_CONSISTENCY = "ins_np+unc (w/o consist.)"
 
 PipelineFactory = Callable[..., OnlinePipeline]  # (method, uncertainty, **config overrides)
 
@@ -58,19 +60,23 @@ class AblationSpec:
     device: str = "cpu"
 
 
-def _with_drift(factory: PipelineFactory) -> Callable[[str, bool], OnlinePipeline]:
-    """Measure drift every frame for the Table 5 methods (outside the timed stages)."""
-
-    def make(method: str, uncertainty: bool) -> OnlinePipeline:
-        if method in TABLE5 and not uncertainty:
-            return factory(method, uncertainty, drift_every=1)
-        return factory(method, uncertainty)
-
-    return make
+def _factories(spec: AblationSpec) -> dict[str, Callable[[], OnlinePipeline]]:
+    """Every pipeline of the ablation; the Table 5 methods measure drift every frame (outside
+    the timed stages)."""
+    out: dict[str, Callable[[], OnlinePipeline]] = {}
+    for label in (*TABLE4, *EXTRA4, "ins_np+unc"):
+        method, unc = parse_method(label)
+        extra = {"drift_every": 1} if label in TABLE5 else {}
+        out[label] = partial(spec.main, method, unc, **extra)
+    if spec.no_consistency is not None:
+        out[NO_CONSISTENCY] = partial(spec.no_consistency, "ins_np", True)
+    return out
 
 
 def table5_rows(runs: Mapping[str, MethodRun]) -> list[list[Any]]:
-    """``[method, MSE updated (1e-3), MSE all (1e-3), KL (1e-3), frames]`` for ``ins`` / ``ins_np``."""
+    """``[method, MSE network (1e-3), MSE updated (1e-3), MSE stored (1e-3), KL (1e-3), frames]``
+    for ``ins`` / ``ins_np``: the incremental network's own estimate at every site, the frame's
+    updated sites, and the pipeline's stored outputs of all voxels, against a full forward."""
     rows = []
     for label in TABLE5:
         if label not in runs:
@@ -80,6 +86,7 @@ def table5_rows(runs: Mapping[str, MethodRun]) -> list[list[Any]]:
             continue
         rows.append([
             {"ins": "w/o neighbor prop. (ins)", "ins_np": "ours (ins_np)"}[label],
+            1e3 * float(np.mean([d["network"]["mse"] for d in per])),
             1e3 * float(np.mean([d["updated"]["mse"] for d in per])),
             1e3 * float(np.mean([d["all"]["mse"] for d in per])),
             1e3 * float(np.mean([d["all"]["kl"] for d in per])),
@@ -91,10 +98,8 @@ def table5_rows(runs: Mapping[str, MethodRun]) -> list[list[Any]]:
 def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     """Run every ablation, write ``spec.results_md`` and ``spec.out_dir/ablation.json``."""
     labels = [*TABLE4, *EXTRA4, "ins_np+unc"]
-    main = run_methods(labels, _with_drift(spec.main), spec.sequences, spec.settings)
-    nocons = None
-    if spec.no_consistency is not None:
-        nocons = run_methods(["ins_np+unc"], spec.no_consistency, spec.sequences, spec.settings)
+    main = run_methods(_factories(spec), spec.sequences, spec.settings)
+    nocons = main.pop(NO_CONSISTENCY, None)
 
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -102,6 +107,8 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     md_path.parent.mkdir(parents=True, exist_ok=True)
     fig_dir = md_path.parent / "figures"
     curves = {k: main[k].curve() for k in labels}
+    if nocons is not None:
+        curves[NO_CONSISTENCY] = nocons.curve()
     curve_png = plot_curves(curves, ["miou", "ap50"], fig_dir / "online_curves.png",
                             "accuracy vs frames integrated")
     timing_png = plot_timing_bars({k: main[k].timing for k in labels}, fig_dir / "online_timing.png",
@@ -115,7 +122,9 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     md += [f"- {s}" for s in spec.setup]
     md.append(f"- machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
               f"{torch.get_num_threads()} CPU threads\n")  # fmt: skip
-    md.append("Regenerate with the command above; every number below comes from that run.\n")
+    md.append("Regenerate with the command above; every number below comes from that run. All "
+              "methods ran in one process, interleaved frame by frame (each method processes frame i "
+              "before any processes frame i+1), so machine load affects their timings alike.\n")
 
     md.append("## Table 4: effect of INS-Conv\n")
     names4 = {"frustum": "w/o INS-Conv (frustum)", "ins": "INS-Conv, w/o neighbor prop. (ins)",
@@ -128,16 +137,18 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
 
     md.append("## Table 5: approximation error to full propagation\n")
     rows5 = table5_rows(main)
-    md.append(md_table(["method", "MSE at updated sites (1e-3)", "MSE all voxels (1e-3)",
-                        "KL all voxels (1e-3)", "frames"], rows5, digits=3))  # fmt: skip
+    md.append(md_table(["method", "MSE network, all sites (1e-3)", "MSE updated sites (1e-3)",
+                        "MSE stored outputs (1e-3)", "KL stored (1e-3)", "frames"], rows5, digits=3))  # fmt: skip
     md.append("\nPer-frame MSE of the last-layer features against a full forward of the current "
-              "scene, averaged over frames (the paper's definition); refreshes as configured.\n")
+              "scene, averaged over frames (the paper's definition): of the incremental network's "
+              "own estimate at every site (the paper's number), at the frame's updated sites, and of "
+              "the pipeline's stored outputs (a voxel keeps the output of its last update); "
+              "refreshes as configured.\n")
 
     md.append("## Table 6: temporal consistency constraint\n")
     if nocons is not None:
         md.append(md_table(["model", "AP50", "mIoU", "AP"], [
-            ["w/o consist.", nocons["ins_np+unc"].metrics.get("ap50"), nocons["ins_np+unc"].metrics.get("miou"),
-             nocons["ins_np+unc"].metrics.get("ap")],
+            ["w/o consist.", nocons.metrics.get("ap50"), nocons.metrics.get("miou"), nocons.metrics.get("ap")],
             ["ours", main["ins_np+unc"].metrics.get("ap50"), main["ins_np+unc"].metrics.get("miou"),
              main["ins_np+unc"].metrics.get("ap")],
         ]))  # fmt: skip
@@ -164,7 +175,7 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     md_path.write_text("\n".join(md))
 
     summary = {"main": {k: r.summary() for k, r in main.items()},
-               "no_consistency": None if nocons is None else {k: r.summary() for k, r in nocons.items()},
+               "no_consistency": None if nocons is None else nocons.summary(),
                "table5": rows5}  # fmt: skip
     write_json(out / "ablation.json", summary)
     return summary

@@ -18,7 +18,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -258,13 +258,6 @@ def rss_bytes() -> int:
         return 0
 
 
-def _read_frame(seq: FrameSequence, i: int, pipeline: OnlinePipeline, where: str):
-    pose = seq.pose(i)
-    fr = seq.frame(i)
-    check_frame_input(fr.depth, pose, pipeline.recon_config, where)
-    return pose, fr
-
-
 def save_frame_prediction(path: Path, pred: ScenePrediction, frame: int) -> None:
     """Per-frame prediction file: grid, semantic, instance (npz)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -274,50 +267,85 @@ def save_frame_prediction(path: Path, pred: ScenePrediction, frame: int) -> None
 def run_sequence(pipeline: OnlinePipeline, seq: SequenceInput, settings: RunSettings | None = None,
                  position: int = 0) -> SequenceResult:
     """Run ``pipeline`` over every frame of ``seq`` and evaluate the final scene."""
+    label = pipeline.config.label
+    return run_interleaved({label: pipeline}, seq, settings, position)[label]
+
+
+def run_interleaved(pipelines: Mapping[str, OnlinePipeline], seq: SequenceInput,
+                    settings: RunSettings | None = None, position: int = 0) -> dict[str, SequenceResult]:
+    """Run several pipelines over ``seq`` in lockstep: every pipeline processes frame ``i``
+    before any processes frame ``i + 1`` (frames are read once), so a change of machine load
+    during the run affects every method alike. Returns ``{label: SequenceResult}``."""
     st = settings or RunSettings()
-    pipeline.labeler = seq.labeler
-    pipeline.reset()
     frames = seq.frames
     n = len(frames) if st.max_frames is None else min(len(frames), st.max_frames)
-    res = SequenceResult(seq.name, pipeline.config.label, n)
+    results = {}
+    for label, pipe in pipelines.items():
+        pipe.labeler = seq.labeler
+        pipe.reset()
+        results[label] = SequenceResult(seq.name, label, n)
     it: Any = range(n)
     bar = None
     if st.progress:
         from tqdm import tqdm
 
-        bar = tqdm(it, desc=f"{pipeline.config.label} {seq.name}", unit="frame", position=position, leave=False)
+        desc = f"{next(iter(pipelines)) if len(pipelines) == 1 else f'{len(pipelines)} methods'} {seq.name}"
+        bar = tqdm(it, desc=desc, unit="frame", position=position, leave=False)
         it = bar
     t0 = time.perf_counter()
     for i in it:
         where = f"{seq.name} frame {i}"
         try:
-            pose, fr = _read_frame(frames, i, pipeline, where)
+            pose, fr = frames.pose(i), frames.frame(i)
         except (ValueError, OSError) as e:
             warnings.warn(f"skipping {where}: {e}", SkippedFrameWarning, stacklevel=2)
-            res.skipped.append({"frame": i, "reason": str(e)})
+            for res in results.values():
+                res.skipped.append({"frame": i, "reason": str(e)})
             continue
-        rec = pipeline.process(fr.depth, fr.color, frames.intrinsic, pose, i, where)
-        res.records.append(rec)
-        k = pipeline.frames
-        res.memory.append((i, rec.num_voxels, pipeline.nbytes(), rss_bytes()))
-        if k and (st.eval_every and k % st.eval_every == 0 or st.save_every and k % st.save_every == 0):
-            pred = pipeline.predictions()
-            if st.eval_every and k % st.eval_every == 0:
-                m = evaluate_prediction(pred, st.min_region_size)
-                res.curve.append({"frame": i, "processed": k, "voxels": rec.num_voxels,
-                                  **{key: m[key] for key in ("miou", "macc", "ap", "ap50", "ap25")}})
-            if st.save_every and k % st.save_every == 0 and st.out_dir is not None:
-                save_frame_prediction(Path(st.out_dir) / "frames" / seq.name / f"{i:06d}.npz", pred, i)
+        for label, pipe in pipelines.items():
+            res = results[label]
+            try:
+                check_frame_input(fr.depth, pose, pipe.recon_config, where)
+            except ValueError as e:
+                if label == next(iter(pipelines)):
+                    warnings.warn(f"skipping {where}: {e}", SkippedFrameWarning, stacklevel=2)
+                res.skipped.append({"frame": i, "reason": str(e)})
+                continue
+            rec = pipe.process(fr.depth, fr.color, frames.intrinsic, pose, i, where)
+            _record(res, rec, pipe, st, i)
         if bar is not None:
-            t = rec.total_time
-            bar.set_postfix(vox=rec.num_voxels, pts=rec.num_input, ms=f"{1000 * t:.0f}")
-    res.wall_seconds = time.perf_counter() - t0
+            last = results[next(iter(pipelines))].records
+            if last:
+                bar.set_postfix(vox=last[-1].num_voxels, pts=last[-1].num_input, ms=f"{1000 * last[-1].total_time:.0f}")
+    wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
-    if len(pipeline.scene):
-        res.prediction = pipeline.predictions()
-        res.final = evaluate_prediction(res.prediction, st.min_region_size)
-    return res
+    for label, pipe in pipelines.items():
+        res = results[label]
+        res.wall_seconds = wall
+        if len(pipe.scene):
+            res.prediction = pipe.predictions()
+            res.final = evaluate_prediction(res.prediction, st.min_region_size)
+    return results
+
+
+def _record(res: SequenceResult, rec: FrameRecord, pipe: OnlinePipeline, st: RunSettings, i: int) -> None:
+    """Append a frame's record; per-frame metrics / prediction files when due."""
+    res.records.append(rec)
+    k = pipe.frames
+    res.memory.append((i, rec.num_voxels, pipe.nbytes(), rss_bytes()))
+    due_eval = bool(k and st.eval_every and k % st.eval_every == 0)
+    due_save = bool(k and st.save_every and k % st.save_every == 0 and st.out_dir is not None)
+    if not (due_eval or due_save):
+        return
+    pred = pipe.predictions()
+    if due_eval:
+        m = evaluate_prediction(pred, st.min_region_size)
+        res.curve.append({"frame": i, "processed": k, "voxels": rec.num_voxels,
+                          **{key: m[key] for key in ("miou", "macc", "ap", "ap50", "ap25")}})
+    if due_save:
+        tag = res.method.replace("+", "_")
+        save_frame_prediction(Path(st.out_dir) / "frames" / tag / res.name / f"{i:06d}.npz", pred, i)
 
 
 def prediction_on_vertices(pred: ScenePrediction, vertices: np.ndarray, voxel_size: float
@@ -409,46 +437,38 @@ class MethodRun:
 
 
 def run_methods(
-    labels: Sequence[str],
-    make_pipeline: Callable[[str, bool], OnlinePipeline],
+    pipelines: Mapping[str, Callable[[], OnlinePipeline]],
     sequences: Sequence[SequenceInput],
     settings: RunSettings | None = None,
     on_result: Callable[[SequenceResult, OnlinePipeline], None] | None = None,
 ) -> dict[str, MethodRun]:
-    """Run every method on every sequence.
+    """Run every method on every sequence, the methods interleaved frame by frame.
 
     Args:
-        labels: method labels (see :func:`parse_method`).
-        make_pipeline: ``(method, uncertainty) -> OnlinePipeline`` (a fresh one per method).
+        pipelines: ``{label: factory}``; each factory makes the method's pipeline (one per
+            method, reused across sequences; pipelines must not share incremental state).
         sequences: the sequences.
         settings: run settings shared by all.
-        on_result: called after each sequence (e.g. to write its PLY / submission files).
+        on_result: called after each sequence and method (e.g. to write PLY / submission files).
     """
     st = settings or RunSettings()
-    parsed = [(lab, *parse_method(lab)) for lab in labels]
-    runs: dict[str, MethodRun] = {}
+    pipes = {label: make() for label, make in pipelines.items()}
+    evs = {label: SceneEvaluator(min_region_size=st.min_region_size) for label in pipes}
+    results: dict[str, list[SequenceResult]] = {label: [] for label in pipes}
     outer: Any = None
-    if st.progress and len(parsed) * len(sequences) > 1:
+    if st.progress and len(sequences) > 1:
         from tqdm import tqdm
 
-        outer = tqdm(total=len(parsed) * len(sequences), desc="sequences", unit="seq")
-    for label, method, unc in parsed:
-        pipe = make_pipeline(method, unc)
-        ev = SceneEvaluator(min_region_size=st.min_region_size)
-        results = []
-        for seq in sequences:
-            res = run_sequence(pipe, seq, st, position=1 if outer is not None else 0)
-            res.method = label
+        outer = tqdm(sequences, desc="sequences", unit="seq")
+    for seq in outer if outer is not None else sequences:
+        for label, res in run_interleaved(pipes, seq, st, position=1 if outer is not None else 0).items():
             if res.prediction is not None:
-                ev.add(res.prediction)
+                evs[label].add(res.prediction)
             if on_result is not None:
-                on_result(res, pipe)
-            results.append(res)
-            if outer is not None:
-                outer.update(1)
-        records = [r for res in results for r in res.records]
-        runs[label] = MethodRun(label, results, ev.compute(), timing_summary(records),
-                                sum(len(r.skipped) for r in results))
-    if outer is not None:
-        outer.close()
-    return runs
+                on_result(res, pipes[label])
+            results[label].append(res)
+    return {
+        label: MethodRun(label, rs, evs[label].compute(), timing_summary([r for res in rs for r in res.records]),
+                         sum(len(r.skipped) for r in rs))
+        for label, rs in results.items()
+    }

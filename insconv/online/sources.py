@@ -175,16 +175,6 @@ def load_artifact(path: str | Path, mode: str, device: str | torch.device = "cpu
     return net, plain_from_incremental(net, device)
 
 
-def set_mode(net, mode: str) -> None:
-    """Put an incremental network in ``mode`` (``exact``, ``ins`` or ``ins_np``)."""
-    if mode not in INCREMENTAL_MODES:
-        raise ValueError(f"incremental mode must be one of {INCREMENTAL_MODES}, got {mode!r}")
-    if callable(getattr(net, "set_mode", None)):
-        net.set_mode(mode)
-    else:
-        net.mode = mode
-
-
 def incremental_from_model(model: InsConvNet, mode: str, device: str | torch.device = "cpu"):
     """An incremental network (``mode``) sharing the weights of a plain :class:`InsConvNet`
     (no neighbour-propagation weights: ``ins_np`` then propagates nothing extra; exported

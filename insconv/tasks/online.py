@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +21,18 @@ from omegaconf import DictConfig, OmegaConf
 
 from insconv.models import InsConvNet
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
-from insconv.online.runner import RunSettings, SequenceInput, dataset_sequences, run_methods
+from insconv.online.runner import (
+    RunSettings,
+    SequenceInput,
+    dataset_sequences,
+    parse_method,
+    run_methods,
+)
 from insconv.online.sources import (
     IncrementalNetwork,
     PlainNetwork,
     incremental_from_model,
     load_artifact,
-    set_mode,
 )
 
 log = logging.getLogger(__name__)
@@ -47,22 +53,24 @@ def _plain_model(cfg: DictConfig) -> InsConvNet:
 
 
 def network_factory(cfg: DictConfig) -> Callable[[str], IncrementalNetwork | PlainNetwork]:
-    """``method -> network`` built from ``cfg.artifact`` / ``cfg.checkpoint`` / ``cfg.model``."""
+    """``method -> network`` built from ``cfg.artifact`` / ``cfg.checkpoint`` / ``cfg.model``.
+
+    Plain methods share one plain network; every incremental network is a fresh one (own
+    caches, shared weights), so pipelines can run side by side.
+    """
     device = torch.device(cfg.get("device") or "cpu")
     cache: dict[str, Any] = {}
 
     def make(method: str):
         incremental = method in ("ins", "ins_np", "exact")
         if cfg.get("artifact"):
-            if "net" not in cache:
-                cache["net"], cache["plain"] = load_artifact(cfg.artifact, method if incremental else "ins", device)
-            if not incremental:
-                return cache["plain"]
-            set_mode(cache["net"], method)
-            return IncrementalNetwork(cache["net"], device, reference=cache["plain"])
+            net, plain = load_artifact(cfg.artifact, method if incremental else "ins", device)
+            plain = cache.setdefault("plain", plain)
+            return IncrementalNetwork(net, device, reference=plain) if incremental else plain
         if "model" not in cache:
             cache["model"] = _plain_model(cfg)
-        plain = PlainNetwork(cache["model"], device)
+            cache["plain"] = PlainNetwork(cache["model"], device)
+        plain = cache["plain"]
         if not incremental:
             return plain
         return IncrementalNetwork(incremental_from_model(cache["model"], method, device), device, reference=plain)
@@ -163,7 +171,9 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
                 raise ValueError(f"{res.name}: submission export needs the scene mesh (online.eval.labels)")
             export_submission(res, seq.mesh_vertices, voxel, out_dir / "submission" / tag)
 
-    runs = run_methods(list(oc.methods), pipeline_factory(cfg), seqs, settings_from_cfg(cfg, out_dir), on_result)
+    make = pipeline_factory(cfg)
+    pipelines = {label: partial(make, *parse_method(label)) for label in oc.methods}
+    runs = run_methods(pipelines, seqs, settings_from_cfg(cfg, out_dir), on_result)
     summary = write_run_report(runs, out_dir, config=OmegaConf.to_container(cfg, resolve=True))
     first = next(iter(runs.values()))
     summary["primary"] = first.metrics.get("miou")
@@ -189,7 +199,7 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
     source = cfg.get("artifact") or cfg.get("checkpoint") or "random weights (model=...)"
     d = cfg.data
     setup = [
-        f"command: `python -m insconv.tasks.online mode=ablation {' '.join(_overrides())}`".rstrip(),
+        f"command: `python eval.py --config-name online {' '.join(_overrides())}`".rstrip(),
         f"data: `{d.root}` split `{ab.split}`, {len(seqs)} sequences "
         f"({', '.join(s.name for s in seqs)}), frame step {ab.frame_step}, max frames {ab.max_frames}",
         f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "

@@ -65,8 +65,10 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
         for kind in ("semantic", "instance"):
             ply = read_ply(out / "ply" / tag / f"{SCENE}_{kind}.ply")
             assert len(ply.elements["vertex"]["x"]) == m["sequences"][0]["memory"][-1]["voxels"]
-        frames = sorted((out / "frames" / SCENE).glob("*.npz"))
+        frames = sorted((out / "frames" / tag / SCENE).glob("*.npz"))
         assert [f.name for f in frames] == ["000002.npz", "000005.npz"]
+        saved = np.load(frames[-1])
+        assert len(saved["semantic"]) == len(saved["grid"]) == m["sequences"][0]["memory"][-1]["voxels"]
     incremental = [lab for lab in ALL_METHODS if parse_method(lab)[0] in ("ins", "ins_np", "exact")]
     for label in incremental:
         kinds = [d["kind"] for d in data["methods"][label]["drift"]]
@@ -155,10 +157,11 @@ def test_ablation_writes_results_with_all_tables(tmp_path):
     )
     summary = run(cfg)
     assert set(summary["main"]) == {"frustum", "ins", "ins_np", "exact", "full", "blocks", "ins_np+unc"}
-    assert set(summary["no_consistency"]) == {"ins_np+unc"}
+    assert summary["no_consistency"]["method"] == "ins_np+unc (w/o consist.)"
+    assert summary["no_consistency"]["timing"]["frames"] == 5
     # Table 5: one error measurement per frame after the first, for ins and ins_np
     assert [r[0] for r in summary["table5"]] == ["w/o neighbor prop. (ins)", "ours (ins_np)"]
-    assert all(r[4] == 4 for r in summary["table5"])
+    assert all(r[5] == 4 for r in summary["table5"])
     text = results.read_text()
     for heading in ("Table 4", "Table 5", "Table 6", "Table 7", "Accuracy vs frames integrated"):
         assert heading in text
