@@ -97,7 +97,7 @@ class Pyramid:
     def parents(self, level: int, rows: Tensor) -> tuple[Tensor, Tensor]:
         """Parent rows on ``level + 1`` and child offsets ``k`` of ``rows`` on ``level``."""
         lv = self.levels[level]
-        return lv.parent.data[rows], lv.child_k.data[rows]
+        return lv.parent.data.index_select(0, rows), lv.child_k.data.index_select(0, rows)
 
     def children(self, level: int, rows: Tensor) -> Tensor:
         """Sorted rows on ``level - 1`` whose parent is one of ``rows`` (a level-``level`` set)."""

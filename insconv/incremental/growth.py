@@ -56,8 +56,9 @@ class GrowBuffer:
         if n <= self.capacity:
             return
         cap = max(n, int(self.capacity * self.growth), self.min_capacity)
-        buf = torch.full((cap, *self.row_shape), self.fill, dtype=self.dtype, device=self.device)
+        buf = torch.empty((cap, *self.row_shape), dtype=self.dtype, device=self.device)
         buf[: self.n] = self._buf[: self.n]
+        buf[self.n:] = self.fill
         self._buf = buf
         self.reallocations += 1
 

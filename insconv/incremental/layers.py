@@ -77,7 +77,8 @@ class StepContext:
 
     ``n_prev[l]``: rows of level ``l`` before the step (rows at or above are new);
     ``from_empty``: every row is new (reset / refresh); ``memo``: per-step geometry shared
-    by layers with the same residual set; ``pending``: stored outputs to commit.
+    by layers with the same residual set; ``pending``: stored outputs to commit;
+    ``constants``: per-step constants of layers (BatchNorm affines).
     """
 
     def __init__(self, pyr: Pyramid, mode: str = "ins", up_rule: str = "restrict",
@@ -92,28 +93,37 @@ class StepContext:
         self.input_rows: Tensor | None = None
         self.residual_sites = [0] * pyr.num_levels
         self._memo: dict[tuple, tuple[list[Tensor], object]] = {}
+        self.constants: dict[tuple, object] = {}
         self._ins_sets: dict[tuple[int, bool], Tensor] = {}
 
-    def any_new(self, level: int, rows: Tensor) -> bool:
-        return self.pyr.levels[level].n > self.n_prev[level] and rows.numel() > 0 and \
-            int(rows[-1]) >= self.n_prev[level]
+    def _new_rows(self, level: int, rows: Tensor) -> tuple[Tensor, Tensor] | None:
+        """Positions ``[R_new]`` in the sorted ``rows`` of the rows that are new in this step
+        and their mask ``[R, 1]`` (None: no new row; memoised per step; not ``from_empty``)."""
+        n_prev = self.n_prev[level]
+        if self.pyr.levels[level].n == n_prev or rows.numel() == 0:
+            return None
+
+        def build():
+            start = int(torch.searchsorted(rows, torch.tensor(n_prev, device=rows.device)))
+            if start == rows.numel():
+                return None
+            return torch.arange(start, rows.numel(), device=rows.device), (rows >= n_prev)[:, None]
+
+        return self.memo(("new", level), [rows], build)
 
     def zero_new(self, level: int, rows: Tensor, values: Tensor) -> Tensor:
         """``values`` with rows that are new in this step set to 0 (their previous value)."""
         if self.from_empty:
             return torch.zeros_like(values)
-        if not self.any_new(level, rows):
-            return values
-        return values.masked_fill((rows >= self.n_prev[level])[:, None], 0)
+        new = self._new_rows(level, rows)
+        return values if new is None else values.masked_fill(new[1], 0)
 
     def new_positions(self, level: int, rows: Tensor) -> Tensor:
         """Positions in the sorted ``rows`` of the rows that are new in this step."""
         if self.from_empty:
             return torch.arange(rows.numel(), device=rows.device)
-        if not self.any_new(level, rows):
-            return rows.new_zeros(0)
-        start = int(torch.searchsorted(rows, torch.tensor(self.n_prev[level], device=rows.device)))
-        return torch.arange(start, rows.numel(), device=rows.device)
+        new = self._new_rows(level, rows)
+        return rows.new_zeros(0) if new is None else new[0]
 
     def memo(self, key: tuple, tensors: list[Tensor], build: Callable[[], object]):
         """Cache ``build()`` for this step under ``key`` plus the identity of ``tensors``."""
@@ -138,9 +148,10 @@ class StepContext:
         """Write every pending residual into its layer's cache."""
         for op, msg in self.pending:
             if msg.rows.numel():
-                op.cache.data[msg.rows] += msg.delta.to(op.cache.dtype)
+                op.cache.data.index_add_(0, msg.rows, msg.delta.to(op.cache.dtype))
         self.pending.clear()
         self._memo.clear()
+        self.constants.clear()
 
     def ins_set(self, level: int, post: bool) -> Tensor:
         """The residual set ``ins`` mode would use at ``level`` (calibration): ``B_0`` = input
@@ -208,7 +219,9 @@ class StoredOp(IncOp):
     def value_prev(self, ctx: StepContext, rows: Tensor) -> Tensor:
         if not self.stored:
             raise RuntimeError(f"{self.name}: output is not stored (no layer required it)")
-        return ctx.zero_new(self.level, rows, self.cache.data[rows])
+        if ctx.from_empty:  # committed rows of this pass are not previous values
+            return self.cache.data.new_zeros((rows.numel(), self.channels))
+        return self.cache.data.index_select(0, rows)  # new rows hold the fill 0 until the commit
 
     def _emit(self, ctx: StepContext, msg: Msg) -> Msg:
         if self.stored:
@@ -235,7 +248,59 @@ def _bias_on_new(ctx: StepContext, out: Tensor, level: int, rows: Tensor, bias: 
     return out
 
 
-DENSE_GATHER_LIMIT = 1 << 18  # gathered elements (rows x offsets x channels) up to which a conv is one matmul
+def _cached(cache: dict | None, key: tuple, build: Callable[[], object]):
+    """``cache[key]``, built on first use (no cache: built every time)."""
+    hit = cache.get(key) if cache is not None else None
+    if hit is None:
+        hit = build()
+        if cache is not None:
+            cache[key] = hit
+    return hit
+
+
+def _padded_index(table: Tensor, pad: int) -> Tensor:
+    """``table [n, K]`` flattened to ``[n * K]`` with -1 replaced by ``pad``."""
+    return torch.where(table >= 0, table, pad).view(-1)
+
+
+def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, Tensor, list[int], list[int]]:
+    """Pairs of all ``tables [n_out, K]`` sorted by offset, without the first table's
+    ``identity`` column: input positions ``[P]``, output positions ``[P]``, the non-empty
+    offsets and their pair counts."""
+    ks, ins, outs = [], [], []
+    for i, t in enumerate(tables):
+        tt = t.t()
+        valid = tt >= 0
+        if i == 0 and identity is not None:
+            valid[identity] = False
+        k, o = valid.nonzero(as_tuple=True)
+        ks.append(k)
+        outs.append(o)
+        ins.append(tt[k, o])
+    k = torch.cat(ks)
+    order = torch.argsort(k, stable=True)
+    counts = torch.bincount(k, minlength=tables[0].shape[1]).tolist()
+    ks = [kk for kk, c in enumerate(counts) if c]
+    return torch.cat(ins)[order], torch.cat(outs)[order], ks, [counts[kk] for kk in ks]
+
+
+def _pair_conv(z: Tensor, w: Tensor, pairs: tuple, n_out: int, identity: int | None) -> Tensor:
+    """One gather of the pairs, one GEMM per non-empty offset, one scatter-add; the
+    ``identity`` offset (``o -> o``) is one GEMM on ``z[:n_out]`` straight into the output."""
+    in_idx, out_idx, ks, sizes = pairs
+    g = z.index_select(0, in_idx)
+    y = g.new_empty((g.shape[0], w.shape[2]))
+    wk = w.unbind(0)
+    for gk, yk, k in zip(g.split(sizes), y.split(sizes), ks):
+        torch.mm(gk, wk[k], out=yk)
+    out = z.new_zeros((n_out, w.shape[2])) if identity is None else z[:n_out] @ wk[identity]
+    return out.index_add_(0, out_idx, y)
+
+
+DENSE_WASTE_LIMIT = 1 << 22
+"""Wasted multiply-adds (absent pairs x C_in x C_out) up to which a conv is one dense matmul."""
+PAIR_CONV_MAX_PAIRS = 1 << 17
+"""Pairs up to which a conv gathers all its pairs at once (larger: the engine's chunked plans)."""
 
 
 def table_conv(z: Tensor, weight: Tensor, tables: list[Tensor], identity: int | None = None,
@@ -243,33 +308,36 @@ def table_conv(z: Tensor, weight: Tensor, tables: list[Tensor], identity: int | 
     """``out[o] = sum_t sum_k z[t[o, k]] @ W_k`` over position tables ``t [n_out, K]`` into
     ``z [N, C_in]`` (-1 = no input); weight ``[K, C_in, C_out]``.
 
-    Small problems (``n_out * K * C_in <= DENSE_GATHER_LIMIT``, the usual residual sets at
-    coarse levels) gather ``[n_out, K * C_in]`` once and run one matmul; larger ones use the
-    engine's gather-GEMM-scatter. ``identity``: the first table's centre column is ``o -> o``.
-    ``cache``: kernel maps per table (kept by the caller with the tables), so layers sharing
-    a residual set share the maps and the engine's execution plans.
+    Three paths by size: a dense gather ``[n_out, K * C_in]`` and one matmul while the absent
+    pairs cost at most :data:`DENSE_WASTE_LIMIT` multiply-adds; up to
+    :data:`PAIR_CONV_MAX_PAIRS` pairs one gather of the pairs, one GEMM per non-empty offset
+    and one scatter-add (measured 1.5-3x faster than the engine on residual sets); above it
+    (full passes) the engine's chunked gather-GEMM-scatter. ``identity``: the first table's
+    centre column is ``o -> o`` (``z[o]`` for ``o < n_out``). ``cache``: per-table index
+    structures and maps (kept by the caller with the tables), shared by the layers of a
+    residual set.
     """
     n_out, k = tables[0].shape
-    cin = z.shape[1]
+    cin, n_in = z.shape[1], z.shape[0]
     w = weight.to(z.dtype)
     if n_out == 0:
         return z.new_zeros((0, w.shape[2]))
-    if n_out * k * cin <= DENSE_GATHER_LIMIT:
+    tkey = tuple(id(t) for t in tables)
+    n_pairs = _cached(cache, ("n_pairs", *tkey), lambda: int(sum(int((t >= 0).sum()) for t in tables)))
+    if (n_out * k - n_pairs) * cin * w.shape[2] <= DENSE_WASTE_LIMIT:
         zp = torch.cat([z, z.new_zeros((1, cin))])
         g = None
         for t in tables:
-            gi = zp[torch.where(t >= 0, t, z.shape[0])]
-            g = gi if g is None else g + gi
-        return g.reshape(n_out, k * cin) @ w.reshape(k * cin, -1)
+            gi = zp.index_select(0, _cached(cache, ("padded", id(t), n_in), lambda t=t: _padded_index(t, n_in)))
+            g = gi if g is None else g.add_(gi)
+        return g.view(n_out, k * cin) @ w.reshape(k * cin, -1)
+    if n_pairs <= PAIR_CONV_MAX_PAIRS:
+        pairs = _cached(cache, ("pairs", *tkey, identity), lambda: _offset_pairs(tables, identity))
+        return _pair_conv(z, w, pairs, n_out, identity)
     out = None
     for i, t in enumerate(tables):
-        ident = identity if i == 0 and z.shape[0] == n_out else None
-        key = (id(t), z.shape[0], ident)
-        kmap = cache.get(key) if cache is not None else None
-        if kmap is None:
-            kmap = map_from_table(t, z.shape[0], n_out, ident)
-            if cache is not None:
-                cache[key] = kmap
+        ident = identity if i == 0 and n_in == n_out else None
+        kmap = _cached(cache, (id(t), n_in, ident), lambda t=t, ident=ident: map_from_table(t, n_in, n_out, ident))
         o = gather_gemm_scatter(z, w, kmap)
         out = o if out is None else out + o
     return out
@@ -533,7 +601,15 @@ class IncBatchNorm(IncOp):
         self.module = module
         self._cached: tuple | None = None
 
-    def _affine(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    def _affine(self, ctx: StepContext, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """``(scale, shift)`` ``[C]`` each, looked up once per step."""
+        key = (id(self), dtype)
+        hit = ctx.constants.get(key)
+        if hit is None:
+            hit = ctx.constants[key] = self._compute_affine(dtype)
+        return hit
+
+    def _compute_affine(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         m = self.module
         params = [t for t in (m.running_mean, m.running_var, m.weight, m.bias) if t is not None]
         key = (dtype, m.eps, *(id(t) for t in params), *(t._version for t in params))
@@ -551,11 +627,11 @@ class IncBatchNorm(IncOp):
 
     def value_prev(self, ctx: StepContext, rows: Tensor) -> Tensor:
         x = self.srcs[0].value_prev(ctx, rows)
-        scale, shift = self._affine(x.dtype)
-        return ctx.zero_new(self.level, rows, x * scale + shift)
+        scale, shift = self._affine(ctx, x.dtype)
+        return ctx.zero_new(self.level, rows, torch.addcmul(shift, x, scale))
 
     def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
-        scale, shift = self._affine(msg.delta.dtype)
+        scale, shift = self._affine(ctx, msg.delta.dtype)
         out = _bias_on_new(ctx, msg.delta * scale, self.level, msg.rows, shift)
         return ctx.note(Msg(self.level, msg.rows, out))
 
@@ -575,20 +651,38 @@ def activation_fn(module: nn.Module) -> Callable[[Tensor], Tensor]:
 
 
 class IncPointwise(IncOp):
-    """Any elementwise nonlinearity ``g`` by Eq. 8: ``dy = g(x_prev + dx) - y_prev`` (a view)."""
+    """Any elementwise nonlinearity ``g`` by Eq. 8: ``dy = g(x_prev + dx) - y_prev`` (a view).
+    ``keeps_zero``: ``g(0) = 0`` (ReLU, LeakyReLU), so new rows need no masking."""
 
     def __init__(self, fn: Callable[[Tensor], Tensor] | nn.Module, src: IncOp, name: str) -> None:
         super().__init__(name, src.level, src.channels, (src,))
         self.fn = activation_fn(fn) if isinstance(fn, nn.Module) else fn
+        self.keeps_zero = bool((self.fn(torch.zeros(1)) == 0).all())
         src.require_prev()
 
+    def _g_prev(self, ctx: StepContext, rows: Tensor, x_prev: Tensor) -> Tensor:
+        y = self.fn(x_prev)
+        return y if self.keeps_zero else ctx.zero_new(self.level, rows, y)
+
     def value_prev(self, ctx: StepContext, rows: Tensor) -> Tensor:
-        return ctx.zero_new(self.level, rows, self.fn(self.srcs[0].value_prev(ctx, rows)))
+        return self._g_prev(ctx, rows, self.srcs[0].value_prev(ctx, rows))
 
     def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
         x_prev = self.srcs[0].value_prev(ctx, msg.rows)
-        y_prev = ctx.zero_new(self.level, msg.rows, self.fn(x_prev))
+        y_prev = self._g_prev(ctx, msg.rows, x_prev)
         return ctx.note(Msg(self.level, msg.rows, self.fn(x_prev + msg.delta) - y_prev))
+
+    def after_bn(self, ctx: StepContext, msg: Msg) -> Msg:
+        """``self(ctx, bn(ctx, msg))`` in one pass, ``bn`` being this layer's source
+        :class:`IncBatchNorm` and ``msg`` the residual of its input: with ``c`` the previous
+        input (0 on new rows), ``dy = g(a (c + dx) + b) - g(a c + b)`` (second term 0 on new rows)."""
+        bn = self.srcs[0]
+        if not isinstance(bn, IncBatchNorm):
+            raise TypeError(f"{self.name}: after_bn needs a BatchNorm source, got {type(bn).__name__}")
+        scale, shift = bn._affine(ctx, msg.delta.dtype)
+        c = bn.srcs[0].value_prev(ctx, msg.rows)
+        y_prev = ctx.zero_new(self.level, msg.rows, self.fn(torch.addcmul(shift, c, scale)))
+        return ctx.note(Msg(self.level, msg.rows, self.fn(torch.addcmul(shift, c + msg.delta, scale)) - y_prev))
 
 
 class IncLinear(IncOp):

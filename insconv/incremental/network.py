@@ -74,8 +74,8 @@ class IncResidualBlock:
         self.out: IncOp = self.add
 
     def __call__(self, ctx: StepContext, x: Msg) -> Msg:
-        h = self.conv1(ctx, self.relu1(ctx, self.bn1(ctx, x)))
-        h = self.conv2(ctx, self.relu2(ctx, self.bn2(ctx, h)))
+        h = self.conv1(ctx, self.relu1.after_bn(ctx, x))
+        h = self.conv2(ctx, self.relu2.after_bn(ctx, h))
         return self.add(ctx, self.skip(ctx, x) if self.skip is not None else x, h)
 
 
@@ -112,9 +112,9 @@ class IncLevel:
             x = b(ctx, x)
         if self.inner is None:
             return x
-        d = self.down(ctx, self.down_relu(ctx, self.down_bn(ctx, x)))
+        d = self.down(ctx, self.down_relu.after_bn(ctx, x))
         h = self.inner(ctx, d)
-        h = self.up(ctx, self.up_relu(ctx, self.up_bn(ctx, h)), skip_rows=x.rows, down_rows=d.rows)
+        h = self.up(ctx, self.up_relu.after_bn(ctx, h), skip_rows=x.rows, down_rows=d.rows)
         h = self.cat(ctx, x, h)
         for b in self.post:
             h = b(ctx, h)
@@ -250,7 +250,7 @@ class IncrementalNet:
             x = self.input(ctx, Msg(0, rows, delta))
             x = self.stem(ctx, x)
             x = self.body(ctx, x)
-            f = self.features(ctx, self.out_bn(ctx, x))
+            f = self.features.after_bn(ctx, x)
             feat = self.features.value_prev(ctx, f.rows) + f.delta
             out = self._heads(f.rows, feat)
             ctx.finish()

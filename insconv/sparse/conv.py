@@ -40,8 +40,9 @@ MIN_PLAN_PAIRS = 4096
 """Maps with fewer pairs skip pattern grouping (the plan would cost more than it saves)."""
 MAX_PATTERN_OFFSETS = 62
 """Pattern grouping needs one bit per offset in an int64 (k <= 3 kernels; k = 5 is per-offset)."""
-CPU_CHUNK_BYTES = 1 << 21
-"""Bytes of one gathered chunk on CPU (about one core's L2; measured best of 128 KiB - 2 MiB)."""
+CPU_CHUNK_BYTES = 1 << 22
+"""Bytes of one gathered chunk on CPU (half of it per core at 2 threads: about one core's L2;
+measured best of 512 KiB - 4 MiB on the reference room)."""
 CUDA_CHUNK_BYTES = 1 << 28
 CPU_MAX_REDUCTION = 768
 """Longest reduction per fp32 / fp64 BLAS call on CPU, for GEMMs of >= 16 rows and >= 2 columns.
@@ -252,12 +253,10 @@ def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _chunk_rows(width: int, dtype: torch.dtype, device: torch.device) -> int:
-    """Rows per chunk: the chunk fills the byte budget; on CPU the weight-gradient GEMM, whose
-    reduction runs over the chunk's rows, stays a single call."""
-    if device.type != "cpu":
-        return max(16, CUDA_CHUNK_BYTES // (max(width, 1) * dtype.itemsize))
-    rows = max(16, min(CPU_MAX_REDUCTION, CPU_CHUNK_BYTES // (max(width, 1) * dtype.itemsize)))
-    if _is_half(dtype):
+    """Rows per chunk: the gathered chunk fills the byte budget."""
+    budget = CPU_CHUNK_BYTES if device.type == "cpu" else CUDA_CHUNK_BYTES
+    rows = max(16, budget // (max(width, 1) * dtype.itemsize))
+    if device.type == "cpu" and _is_half(dtype):
         rows = max(CPU_HALF_ROW_MULTIPLE, rows - rows % CPU_HALF_ROW_MULTIPLE)
     return rows
 
@@ -375,7 +374,12 @@ def _backward(
     for gi, g in enumerate(plan_t.groups):
         width = g.s * cout
         wg = wt.index_select(0, g.offsets).reshape(width, cin) if need_dx else None
-        stack = torch.zeros(width, cin, dtype=acc_dt, device=dev) if need_dw else None
+        # dW stack of the group: [C_in, width] (GEMM rows = C_in, measured faster) unless C_in
+        # is tiny, then [width, C_in] (few-row GEMMs would need short reduction blocks)
+        wide = cin >= 16
+        stack = None
+        if need_dw:
+            stack = torch.zeros((cin, width) if wide else (width, cin), dtype=acc_dt, device=dev)
         step = _chunk_rows(width, dt, dev)
         span = min(step, g.rows)
         if half_cpu:
@@ -399,10 +403,16 @@ def _backward(
             if need_dw:
                 xr = xbuf[: r * cin].view(r, cin)
                 torch.index_select(feats, 0, out_rows, out=xr)
-                ct, xa = (cols.t().float(), xr.float()) if _is_half(dt) else (cols.t(), xr)
-                _mm(ct, xa, stack, accumulate=True)  # [width, C_in] += im2col^T @ feats rows
+                ca, xa = (cols.float(), xr.float()) if _is_half(dt) else (cols, xr)
+                if wide:  # [C_in, width] += feats rows^T @ im2col
+                    _mm(xa.t(), ca, stack, accumulate=True)
+                else:  # [width, C_in] += im2col^T @ feats rows
+                    _mm(ca.t(), xa, stack, accumulate=True)
         if need_dw:
-            gw_t.index_add_(0, g.offsets, stack.view(g.s, cout, cin))
+            if wide:
+                gw.index_add_(0, g.offsets, stack.view(cin, g.s, cout).transpose(0, 1).contiguous())
+            else:
+                gw_t.index_add_(0, g.offsets, stack.view(g.s, cout, cin))
     acc = None
     if need_dx and plan_t.dense_rows < plan_t.n_out:
         n_left = plan_t.n_out - plan_t.dense_rows

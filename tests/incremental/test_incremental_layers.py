@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from incremental.inckit import GraphRunner, align, randomise_bn, scene_sequence
 from torch import nn
 
+from insconv.incremental import layers as inc_layers
 from insconv.incremental.layers import (
     IncAdd,
     IncBatchNorm,
@@ -19,6 +20,7 @@ from insconv.incremental.layers import (
     IncSubMConv,
     IncUpConv,
     activation_fn,
+    table_conv,
 )
 from insconv.incremental.neighbour import NeighbourWeights
 from insconv.sparse import (
@@ -151,6 +153,29 @@ def test_chained_nonlinearities_exact_equal_full():
 def test_activation_without_ins_counterpart_raises():
     with pytest.raises(ValueError, match="no INS counterpart"):
         activation_fn(nn.Linear(2, 2))
+
+
+@pytest.mark.parametrize("path", [{"DENSE_WASTE_LIMIT": 1 << 60},
+                                  {"DENSE_WASTE_LIMIT": -1},
+                                  {"DENSE_WASTE_LIMIT": -1, "PAIR_CONV_MAX_PAIRS": -1}],
+                         ids=["dense", "pairs", "engine"])
+@pytest.mark.parametrize("identity", [None, 13])
+def test_table_conv_paths_equal_reference(path, identity, monkeypatch):
+    for name, value in path.items():
+        monkeypatch.setattr(inc_layers, name, value)
+    torch.manual_seed(0)
+    n_out, n_in, k = 40, 55, 27
+    z, w = torch.randn(n_in, 5, dtype=DT), torch.randn(k, 5, 3, dtype=DT)
+    tables = [torch.where(torch.rand(n_out, k) < 0.3, torch.randint(0, n_in, (n_out, k)), -1) for _ in range(2)]
+    if identity is not None:
+        tables[0][:, identity] = torch.arange(n_out)
+    ref = torch.zeros(n_out, 3, dtype=DT)
+    for t in tables:
+        for o, kk in (t >= 0).nonzero().tolist():
+            ref[o] += z[t[o, kk]] @ w[kk]
+    cache = {}
+    for _ in range(2):  # built, then from the cache
+        assert torch.allclose(table_conv(z, w, tables, identity, cache), ref, atol=TOL)
 
 
 @pytest.mark.parametrize("bias", [False, True])

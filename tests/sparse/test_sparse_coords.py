@@ -5,7 +5,14 @@ import torch
 from sparse.sparsekit import DEVICES, random_coords
 
 import insconv.sparse.coords as coords_module
-from insconv.sparse import CoordIndex, SparseTensor, check_coords, pack_keys, submanifold_map, unpack_keys
+from insconv.sparse import (
+    CoordIndex,
+    SparseTensor,
+    check_coords,
+    pack_keys,
+    submanifold_map,
+    unpack_keys,
+)
 from insconv.sparse.kernel_map import kernel_offsets
 
 
