@@ -23,7 +23,7 @@ augment:
   flip_y: 0.0
   scale: [0.9, 1.1]
   elastic: []             # e.g. [[0.2, 0.04], [0.8, 0.16]]  (granularity m, magnitude m)
-  jitter_offset: true
+  translate: 3.2           # m, uniform per axis: varies the phase of every pooling level
   brightness: 0.05
   contrast: 0.1
   color_gain: 0.03

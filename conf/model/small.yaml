@@ -14,4 +14,4 @@ reps: 1
 num_classes: 20
 embed_dim: 8
 optimizer:
-  lr: 0.005
+  lr: 0.01

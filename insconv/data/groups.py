@@ -423,7 +423,7 @@ class GroupBuilder:
             levels = self.completeness.sample(rng, self.num_partial).tolist()
         partials = self._partials(source, complete, levels, rng)
         cfg = self.augment if augment else None
-        transform = sample_transform(cfg, rng, scene_positions(complete), self.voxel_size)
+        transform = sample_transform(cfg, rng, scene_positions(complete))
         members = [voxelize_scene(complete, transform, self.voxel_size, self.features, 1.0)]
         members += [voxelize_scene(s, transform, self.voxel_size, self.features, lv) for lv, s in partials]
         if crop and self.max_voxels is not None:

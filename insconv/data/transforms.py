@@ -2,7 +2,7 @@
 
 A group is a complete scene and its partial reconstructions. Their voxels must still match by
 coordinate after augmentation, so the random parameters (rotation about z, flips, scale,
-elastic field, sub-voxel offset, colour jitter) are drawn once (:func:`sample_transform`) and
+elastic field, translation, colour jitter) are drawn once (:func:`sample_transform`) and
 the resulting :class:`GroupTransform` is a deterministic function of a point's position and
 colour, applied to each member in turn. Coordinates are metres, colours RGB in 0..255.
 """
@@ -24,7 +24,11 @@ class AugmentConfig:
     scale: (low, high) isotropic scale factor range.
     elastic: ((granularity m, magnitude m), ...) smooth displacement fields (SCN style);
       empty = off.
-    jitter_offset: add a uniform sub-voxel translation so the voxel grid phase varies.
+    translate: metres; a uniform translation in ``[0, translate)`` per axis, so the phase of the
+      voxel grid and of every pooling level varies. Without it the network learns the phase
+      of the floor in the coarsest cells (the training centring puts the floor at z = 0) and
+      fails on scenes whose floor lies elsewhere; use at least the coarsest stride times the
+      voxel size (16 x 5 cm for 5 levels); one voxel size gives only a sub-voxel jitter.
     brightness: max additive shift as a fraction of 255; contrast: max relative change of
       contrast about mid-grey; color_gain: max per-channel additive shift (fraction of 255).
     """
@@ -34,7 +38,7 @@ class AugmentConfig:
     flip_y: float = 0.0
     scale: tuple[float, float] = (0.9, 1.1)
     elastic: tuple[tuple[float, float], ...] = ()
-    jitter_offset: bool = True
+    translate: float = 3.2
     brightness: float = 0.05
     contrast: float = 0.1
     color_gain: float = 0.03
@@ -50,7 +54,7 @@ class AugmentConfig:
         for g, m in self.elastic:
             if not float(g) > 0 or float(m) < 0:
                 raise ValueError(f"augment: field 'elastic' needs granularity > 0, magnitude >= 0, got {(g, m)}")
-        for name in ("rotate_z", "brightness", "contrast", "color_gain"):
+        for name in ("rotate_z", "translate", "brightness", "contrast", "color_gain"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"augment: field '{name}' must be >= 0")
 
@@ -158,7 +162,6 @@ def sample_transform(
     cfg: AugmentConfig | None,
     rng: np.random.Generator,
     ref_points: np.ndarray,
-    voxel_size: float,
 ) -> GroupTransform:
     """Draw one transform for a group.
 
@@ -167,7 +170,6 @@ def sample_transform(
         rng: the group's generator (the only source of randomness).
         ref_points: float [N, 3] points of the complete scene; their xy-centre (and z minimum)
             is the rotation centre and their bounding box the elastic grid's extent.
-        voxel_size: metres; the sub-voxel offset is drawn in ``[0, voxel_size)``.
     """
     if cfg is None:
         return identity_transform()
@@ -189,7 +191,7 @@ def sample_transform(
         flip[1] = -1.0
     rot = rot @ np.diag(flip)
     scale = float(rng.uniform(cfg.scale[0], cfg.scale[1]))
-    offset = rng.uniform(0.0, voxel_size, size=3) if cfg.jitter_offset else np.zeros(3)
+    offset = rng.uniform(0.0, cfg.translate, size=3) if cfg.translate > 0 else np.zeros(3)
     fields = []
     for gran, mag in cfg.elastic:
         span = (hi - lo) + 2 * gran

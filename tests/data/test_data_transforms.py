@@ -17,7 +17,7 @@ def _cloud(n=500, seed=0):
 
 
 def test_identity_keeps_positions_and_colours():
-    t = sample_transform(None, np.random.default_rng(0), _cloud(), 0.05)
+    t = sample_transform(None, np.random.default_rng(0), _cloud())
     p = _cloud()
     assert np.allclose(t.coords(p), p, atol=1e-6)
     c = np.array([[0, 128, 255]], np.uint8)
@@ -28,7 +28,7 @@ def test_identity_keeps_positions_and_colours():
 def test_same_transform_on_subset_gives_subset_including_elastic():
     cfg = AugmentConfig(elastic=((0.3, 0.05), (1.0, 0.2)))
     pts = _cloud(800)
-    t = sample_transform(cfg, np.random.default_rng(3), pts, 0.05)
+    t = sample_transform(cfg, np.random.default_rng(3), pts)
     sub = np.random.default_rng(1).choice(len(pts), 200, replace=False)
     full = t.coords(pts)
     part = t.coords(pts[sub])
@@ -37,9 +37,9 @@ def test_same_transform_on_subset_gives_subset_including_elastic():
 
 
 def test_rigid_part_preserves_distances_and_normals_follow():
-    cfg = AugmentConfig(scale=(1.0, 1.0), flip_x=1.0, jitter_offset=False)
+    cfg = AugmentConfig(scale=(1.0, 1.0), flip_x=1.0, translate=0.0)
     pts = _cloud(50)
-    t = sample_transform(cfg, np.random.default_rng(5), pts, 0.05)
+    t = sample_transform(cfg, np.random.default_rng(5), pts)
     q = t.coords(pts)
     d0 = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
     d1 = np.linalg.norm(q[:, None] - q[None], axis=-1)
@@ -52,10 +52,10 @@ def test_rigid_part_preserves_distances_and_normals_follow():
 
 
 def test_scale_and_colour_ranges():
-    cfg = AugmentConfig(scale=(1.5, 1.5), rotate_z=0, flip_x=0, jitter_offset=False,
+    cfg = AugmentConfig(scale=(1.5, 1.5), rotate_z=0, flip_x=0, translate=0.0,
                         brightness=0.5, contrast=0.5, color_gain=0.2)
     pts = _cloud(20)
-    t = sample_transform(cfg, np.random.default_rng(0), pts, 0.05)
+    t = sample_transform(cfg, np.random.default_rng(0), pts)
     q = t.coords(pts)
     assert np.allclose(np.ptp(q, 0), 1.5 * np.ptp(pts, 0), atol=1e-5)
     c = np.random.default_rng(0).integers(0, 256, (100, 3)).astype(np.uint8)
@@ -67,13 +67,26 @@ def test_scale_and_colour_ranges():
 def test_sampling_is_deterministic_by_rng():
     cfg = AugmentConfig(elastic=((0.5, 0.1),))
     pts = _cloud(100)
-    a = sample_transform(cfg, np.random.default_rng(7), pts, 0.05).coords(pts)
-    b = sample_transform(cfg, np.random.default_rng(7), pts, 0.05).coords(pts)
-    c = sample_transform(cfg, np.random.default_rng(8), pts, 0.05).coords(pts)
+    a = sample_transform(cfg, np.random.default_rng(7), pts).coords(pts)
+    b = sample_transform(cfg, np.random.default_rng(7), pts).coords(pts)
+    c = sample_transform(cfg, np.random.default_rng(8), pts).coords(pts)
     assert np.array_equal(a, b) and not np.allclose(a, c)
 
 
-@pytest.mark.parametrize("bad", [dict(scale=(0.0, 1.0)), dict(scale=(1.2, 1.1)), dict(flip_x=1.5),
+def test_translation_varies_the_phase_of_coarse_levels():
+    # the floor must not always start a 16-voxel cell (a 5-level UNet at 5 cm learns that phase)
+    pts = _cloud(30)
+    z0 = []
+    for seed in range(64):
+        t = sample_transform(AugmentConfig(translate=3.2), np.random.default_rng(seed), pts)
+        assert np.all((t.offset >= 0) & (t.offset < 3.2))
+        z0.append(int(np.floor(t.coords(pts)[:, 2].min() / 0.05)) % 16)
+    assert len(set(z0)) >= 12
+    still = sample_transform(AugmentConfig(translate=0.0, scale=(1.0, 1.0)), np.random.default_rng(0), pts)
+    assert np.array_equal(still.offset, np.zeros(3))
+
+
+@pytest.mark.parametrize("bad", [dict(translate=-1.0), dict(scale=(0.0, 1.0)), dict(scale=(1.2, 1.1)), dict(flip_x=1.5),
                                  dict(elastic=((0.0, 0.1),)), dict(brightness=-0.1)])
 def test_bad_config_raises(bad):
     with pytest.raises(ValueError, match="augment"):
