@@ -12,6 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
+import torch
 from lightning.pytorch.callbacks import Callback
 
 from insconv.data.cache import CacheParams, write_scene_cache
@@ -136,6 +138,21 @@ def tiny_cache(root: str | Path) -> Path:
     """The 4 train / 2 val box-room cache used by the lit and task tests (10 cm voxels)."""
     return write_cache(root, TRAIN_SCENES + VAL_SCENES, seed=0, voxel_size=0.1,
                        splits={"train": TRAIN_SCENES, "val": VAL_SCENES})  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_cache_dir(tmp_path_factory):
+    """Fixture: :func:`tiny_cache` in a session temp dir."""
+    return tiny_cache(tmp_path_factory.mktemp("tiny_cache"))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Fixture (autouse where imported): one intra-op thread per test, restored afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: threading only costs, and is erratic under load
+    yield
+    torch.set_num_threads(threads)
 
 
 def tiny_overrides(cache: str | Path, out: str | Path) -> list[str]:

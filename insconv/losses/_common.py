@@ -26,6 +26,21 @@ def check_int(name: str, t: Tensor) -> None:
         raise ValueError(f"{name}: expected an integer tensor, got {t.dtype}")
 
 
+def check_voxel_inputs(embedding: Tensor, instance: Tensor, batch: Tensor, semantic: Tensor | None) -> int:
+    """Validate embedding [N, D] and the int64 [N] instance / batch / optional semantic; return N."""
+    if embedding.dim() != 2:
+        raise ValueError(f"embedding: expected shape [N, D], got {tuple(embedding.shape)}")
+    n = embedding.shape[0]
+    check_rows("instance", instance, n, 1)
+    check_rows("batch", batch, n, 1)
+    check_int("instance", instance)
+    check_int("batch", batch)
+    if semantic is not None:
+        check_rows("semantic", semantic, n, 1)
+        check_int("semantic", semantic)
+    return n
+
+
 def zero_like_graph(*tensors: Tensor) -> Tensor:
     """A scalar 0 connected to the graph of ``tensors`` (so ``backward`` works, grads are 0)."""
     out = None

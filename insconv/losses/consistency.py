@@ -29,8 +29,7 @@ from insconv.losses._common import (
     IGNORE_INDEX,
     STUFF_CLASSES,
     check_corr,
-    check_int,
-    check_rows,
+    check_voxel_inputs,
     instance_voxel_mask,
     segment_ids,
     segment_mean,
@@ -59,16 +58,7 @@ def consistency_loss(
         semantic: optional int64 [N] labels (stuff / ignored instances excluded).
     Returns: scalar; 0 with zero gradient when no partial voxel maps to an instance.
     """
-    if embedding.dim() != 2:
-        raise ValueError(f"embedding: expected shape [N, D], got {tuple(embedding.shape)}")
-    n = embedding.shape[0]
-    check_rows("instance", instance, n, 1)
-    check_rows("batch", batch, n, 1)
-    check_int("instance", instance)
-    check_int("batch", batch)
-    if semantic is not None:
-        check_rows("semantic", semantic, n, 1)
-        check_int("semantic", semantic)
+    n = check_voxel_inputs(embedding, instance, batch, semantic)
     check_corr(corr, batch)
 
     src = torch.nonzero(corr >= 0).squeeze(1)  # partial voxels with a match

@@ -25,8 +25,7 @@ from torch import Tensor, nn
 from insconv.losses._common import (
     IGNORE_INDEX,
     STUFF_CLASSES,
-    check_int,
-    check_rows,
+    check_voxel_inputs,
     instance_voxel_mask,
     segment_ids,
     segment_mean,
@@ -85,16 +84,7 @@ def discriminative_loss(
     Returns: :class:`DiscriminativeTerms` (total = pull_weight*pull + push_weight*push +
         reg_weight*reg).
     """
-    if embedding.dim() != 2:
-        raise ValueError(f"embedding: expected shape [N, D], got {tuple(embedding.shape)}")
-    n = embedding.shape[0]
-    check_rows("instance", instance, n, 1)
-    check_rows("batch", batch, n, 1)
-    check_int("instance", instance)
-    check_int("batch", batch)
-    if semantic is not None:
-        check_rows("semantic", semantic, n, 1)
-        check_int("semantic", semantic)
+    check_voxel_inputs(embedding, instance, batch, semantic)
 
     keep = instance_voxel_mask(instance, semantic, stuff_classes, ignore_index)
     emb = embedding[keep]

@@ -108,14 +108,30 @@ TIMING_HEADERS = ["method", "Network (ms)", "Clust. (ms)", "Fusion (ms)", "Sem. 
                   "points/frame"]  # fmt: skip
 
 
-def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequence[str], path: Path,
-                title: str = "") -> Path:
-    """One panel per metric of ``{method: [{frame, <metric>...}]}`` against frames integrated."""
+def _pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save_figure(fig, path: Path) -> Path:
+    """Lay out ``fig``, write it to ``path`` (parents created, 120 dpi) and close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequence[str], path: Path,
+                title: str = "") -> Path:
+    """One panel per metric of ``{method: [{frame, <metric>...}]}`` against frames integrated."""
+    plt = _pyplot()
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.5 * len(metrics), 3.4), squeeze=False)
     for ax, m in zip(axes[0], metrics):
         for label, pts in series.items():
@@ -129,21 +145,12 @@ def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequ
     axes[0][0].legend(fontsize=7)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def plot_timing_bars(timings: Mapping[str, Mapping[str, Any]], path: Path, title: str = "") -> Path:
     """Stacked per-stage mean ms per frame, one bar per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     labels = [k for k, t in timings.items() if t.get("frames")]
     stages = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
     fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(labels) + 2), 3.6))
@@ -157,12 +164,7 @@ def plot_timing_bars(timings: Mapping[str, Mapping[str, Any]], path: Path, title
     ax.legend(fontsize=7)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def metrics_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
