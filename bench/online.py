@@ -3,8 +3,8 @@
 One synthetic furnished room (``generate_room(seed)``) scanned along a handheld trajectory
 (``generate_trajectory``) and rendered with ``RoomRenderer``; for each voxel size (default
 5 cm and 2 cm) one run of the online pipeline (``ins_np+unc``, m32, refresh every 100
-frames). In the same run, every ``--full-every`` frames, the ``full`` baseline's work on the
-current scene is timed too: a full network forward of every voxel and a full clustering of
+frames). The methods run in lockstep and, every ``--full-every`` frames, the ``full`` baseline's
+work on the current scene is timed in the same loop: a full network forward of every voxel and a full clustering of
 all of them. Per-frame means (ms), FPS and the speed-ups network-only and joint semantic +
 instance (network + clustering + fusion + semantic) are printed as markdown, with the
 issue's targets (network >= 10x, joint >= 15x faster than full).
@@ -81,44 +81,52 @@ def full_prediction(pipe: OnlinePipeline, out, order, clusters) -> ScenePredicti
     )  # fmt: skip
 
 
-def run(args, voxel: float, seq: InMemorySequence, labeler, label: str, time_full: bool) -> dict:
-    """One pass of ``label`` over ``seq``; with ``time_full`` the full baseline is timed too."""
-    pipe = build(args, voxel, label)
-    pipe.labeler = labeler
-    pipe.reset()
-    ins_net, ins_joint, pts, full_net, full_joint = [], [], [], [], []
+def run(args, voxel: float, seq: InMemorySequence, labeler) -> list[dict]:
+    """All ``args.methods`` over ``seq`` in lockstep (each processes frame i before any
+    processes frame i + 1), the full baseline timed on the first method's scene every
+    ``args.full_every`` frames in the same loop: every number of a row shares the machine load."""
+    pipes = {label: build(args, voxel, label) for label in args.methods}
+    for p in pipes.values():  # warm-up (first-call allocations, kernel-map code paths), then reset
+        for i in range(min(3, len(seq))):
+            fr = seq.frame(i)
+            p.process(fr.depth, fr.color, seq.intrinsic, seq.pose(i), i)
+        p.reference.forward(p.scene.coords(), p.scene.features())
+        p.labeler = labeler
+        p.reset()
+    stats = {label: {"net": [], "joint": [], "pts": []} for label in pipes}
+    full_net, full_joint = [], []
+    ref = next(iter(pipes.values()))
     for i in range(len(seq)):
-        fr = seq.frame(i)
-        rec = pipe.process(fr.depth, fr.color, seq.intrinsic, seq.pose(i), i)
-        t = rec.timings
-        net = t.get("network", 0.0) + t.get("refresh", 0.0)
-        ins_net.append(net)
-        ins_joint.append(net + sum(t.get(s, 0.0) for s in ("selection", "clustering", "fusion", "semantic")))
-        pts.append(rec.num_input)
-        last = i == len(seq) - 1
-        if time_full and ((i + 1) % args.full_every == 0 or last) or last and args.artifact:
-            coords, feats = pipe.scene.coords(), pipe.scene.features()
+        fr, pose = seq.frame(i), seq.pose(i)
+        for label, pipe in pipes.items():
+            rec = pipe.process(fr.depth, fr.color, seq.intrinsic, pose, i)
+            t = rec.timings
+            net = t.get("network", 0.0) + t.get("refresh", 0.0)
+            stats[label]["net"].append(net)
+            stats[label]["joint"].append(net + sum(t.get(s, 0.0) for s in ("selection", "clustering", "fusion", "semantic")))
+            stats[label]["pts"].append(rec.num_input)
+        if (i + 1) % args.full_every == 0 or i == len(seq) - 1:
             t0 = time.perf_counter()
-            out, order = pipe.reference.forward(coords, feats)
+            out, order = ref.reference.forward(ref.scene.coords(), ref.scene.features())
             t1 = time.perf_counter()
-            probs = torch.softmax(out.logits, 1)
-            clusters = pipe.clusterer(out.coords, probs, out.embedding)
+            clusters = ref.clusterer(out.coords, torch.softmax(out.logits, 1), out.embedding)
             t2 = time.perf_counter()
-            if time_full:
-                full_net.append(t1 - t0)
-                full_joint.append(t2 - t0)
-    res = {
-        "label": label, "voxel": voxel, "frames": len(seq), "voxels": len(pipe.scene),
-        "points": float(np.mean(pts)), "ins_net": 1e3 * float(np.mean(ins_net)),
-        "ins_joint": 1e3 * float(np.mean(ins_joint)),
-    }  # fmt: skip
-    if time_full:
-        res.update(full_net=1e3 * float(np.mean(full_net)), full_joint=1e3 * float(np.mean(full_joint)),
-                   full_samples=len(full_net))
-    if args.artifact:
-        res["ins_metrics"] = evaluate_prediction(pipe.predictions(), args.min_region_size)
-        res["full_metrics"] = evaluate_prediction(full_prediction(pipe, out, order, clusters), args.min_region_size)
-    return res
+            full_net.append(t1 - t0)
+            full_joint.append(t2 - t0)
+    rows = []
+    for label, pipe in pipes.items():
+        st = stats[label]
+        r = {
+            "label": label, "voxel": voxel, "frames": len(seq), "voxels": len(pipe.scene),
+            "points": float(np.mean(st["pts"])), "ins_net": 1e3 * float(np.mean(st["net"])),
+            "ins_joint": 1e3 * float(np.mean(st["joint"])), "full_net": 1e3 * float(np.mean(full_net)),
+            "full_joint": 1e3 * float(np.mean(full_joint)), "full_samples": len(full_net),
+        }  # fmt: skip
+        if args.artifact:
+            r["ins_metrics"] = evaluate_prediction(pipe.predictions(), args.min_region_size)
+            r["full_metrics"] = evaluate_prediction(full_prediction(ref, out, order, clusters), args.min_region_size)
+        rows.append(r)
+    return rows
 
 
 def main() -> None:
@@ -153,14 +161,7 @@ def main() -> None:
           f"refresh every {args.refresh_every}, full timed every {args.full_every} frames")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")
-    rows = []
-    for v in args.voxels:
-        first = None
-        for j, label in enumerate(args.methods):
-            r = run(args, v, seq, labeler, label, time_full=j == 0)
-            first = first or r
-            r.update({k: first[k] for k in ("full_net", "full_joint", "full_samples")})
-            rows.append(r)
+    rows = [r for v in args.voxels for r in run(args, v, seq, labeler)]
     print("| voxel | method | frames | final voxels | pts / frame | network ms | full network ms | speed-up "
           "| joint ms | full joint ms | speed-up | FPS joint | FPS joint full |")
     print("|" + " --- |" * 13)
