@@ -157,7 +157,7 @@ def main() -> None:
     labeler = MeshLabeler(room.vertices, room.faces, room.face_semantic, room.face_instance, tolerance=0.1)
 
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
-          f"{args.width}x{args.height}, m32 ({'artifact ' + args.artifact if args.artifact else 'random weights'}), "
+          f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
           f"refresh every {args.refresh_every}, full timed every {args.full_every} frames")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")
