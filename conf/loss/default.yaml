@@ -13,4 +13,4 @@ consistency_delta_v: 0.1
 uncertainty_threshold: 0.8
 uncertainty_pos_weight: null
 class_weights: null
-detach_complete: true
+detach_complete: false   # true: Eq. 9 targets detached; drifts the embeddings (see insconv/losses/consistency.py)

@@ -9,13 +9,16 @@ excluded. The mean over c runs over the instances present in partial scene k (an
 not yet reconstructed has N_c^k = 0), the mean over k over the partial scenes of a group
 that contain any instance voxel, then the loss is averaged over groups (complete scenes).
 
-``u_c`` is detached by default: Eq. 9 asks the partial scenes to predict what the complete
-scene predicts -- the embedding the instance-fusion stage will meet once the scene is
-reconstructed. The complete scene is already supervised by the discriminative loss on its
-(full) ground truth; letting Eq. 9's gradient reach u_c would also pull the complete
-embeddings toward the less informed partial ones (K partial scenes per complete one),
-the same reason the uncertainty labels use detached complete predictions.
-``detach_complete=False`` keeps the symmetric variant for ablation.
+Gradients reach both sides by default (``detach_complete=False``). Detaching ``u_c`` (Eq. 9
+read as "the partial scenes predict what the complete scene predicts") looks natural but is
+unstable: a systematic offset between partial and complete embeddings cannot be closed by a
+parameter that moves every embedding alike (the embedding head's bias, a common feature
+direction), yet the detached loss keeps pushing such parameters the same way every step, and
+Adam turns that into a steady drift. Measured on the main job (80 epochs): embedding norm 266
+with detached targets against ~2 without (``val/disc_reg`` 268 vs 1.9), val mIoU 10.6 % against
+the symmetric variant's higher figure, and online instance fusion, which compares embeddings
+by ``exp(-d^2)``, failed on the drifted network. The symmetric loss is invariant to a common
+offset, so that gradient vanishes. ``detach_complete=True`` keeps the detached variant.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ def consistency_loss(
     corr: Tensor,
     semantic: Tensor | None = None,
     delta_v: float = 0.1,
-    detach_complete: bool = True,
+    detach_complete: bool = False,
     stuff_classes: Sequence[int] = STUFF_CLASSES,
     ignore_index: int = IGNORE_INDEX,
 ) -> Tensor:
@@ -112,7 +115,7 @@ class ConsistencyLoss(nn.Module):
     def __init__(
         self,
         delta_v: float = 0.1,
-        detach_complete: bool = True,
+        detach_complete: bool = False,
         stuff_classes: Sequence[int] = STUFF_CLASSES,
         ignore_index: int = IGNORE_INDEX,
     ) -> None:

@@ -70,7 +70,8 @@ class InsConvLoss(nn.Module):
         uncertainty_threshold: embedding distance above which a partial voxel is uncertain (0.8).
         uncertainty_pos_weight: optional BCE positive weight.
         class_weights: optional [C] cross-entropy class weights.
-        detach_complete: detach the complete-scene instance means in Eq. 9.
+        detach_complete: detach the complete-scene instance means in Eq. 9 (see
+            :func:`insconv.losses.consistency.consistency_loss`).
     """
 
     def __init__(
@@ -88,7 +89,7 @@ class InsConvLoss(nn.Module):
         uncertainty_threshold: float = 0.8,
         uncertainty_pos_weight: float | None = None,
         class_weights: Sequence[float] | None = None,
-        detach_complete: bool = True,
+        detach_complete: bool = False,
         stuff_classes: Sequence[int] = STUFF_CLASSES,
         ignore_index: int = IGNORE_INDEX,
     ) -> None:

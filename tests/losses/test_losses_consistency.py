@@ -47,13 +47,23 @@ def test_groups_are_averaged():
 def test_detach_complete_mean():
     emb, instance, batch, corr, semantic = _group()
     e = emb.clone().requires_grad_()
-    consistency_loss(e, instance, batch, corr, semantic).backward()
+    consistency_loss(e, instance, batch, corr, semantic, detach_complete=True).backward()
     assert torch.equal(e.grad[:6], torch.zeros(6, 2))
     assert e.grad[6:].abs().sum() > 0
     e = emb.clone().requires_grad_()
-    consistency_loss(e, instance, batch, corr, semantic, detach_complete=False).backward()
-    assert e.grad[:4].abs().sum() > 0  # the complete instance voxels now move too
+    consistency_loss(e, instance, batch, corr, semantic).backward()  # default: symmetric
+    assert e.grad[:4].abs().sum() > 0  # the complete instance voxels move too
     assert torch.equal(e.grad[4:6], torch.zeros(2, 2))  # wall / instance-0 voxels never do
+
+
+def test_symmetric_loss_does_not_push_a_common_offset():
+    # a shift applied to every embedding (e.g. the head's bias) changes no distance: the
+    # symmetric loss gives it zero gradient, the detached one keeps pushing it (embedding drift)
+    emb, instance, batch, corr, semantic = _group()
+    for detach, drifts in ((False, False), (True, True)):
+        shift = torch.zeros(1, 2, requires_grad=True)
+        consistency_loss(emb + shift, instance, batch, corr, semantic, detach_complete=detach).backward()
+        assert (shift.grad.abs().max() > 1e-3) == drifts
 
 
 def test_no_partial_and_empty_partial():
