@@ -26,7 +26,9 @@ offset), so no result depends on the order of atomic adds on CUDA.
 
 from __future__ import annotations
 
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import torch
@@ -261,6 +263,61 @@ def _chunk_rows(width: int, dtype: torch.dtype, device: torch.device) -> int:
     return rows
 
 
+HOST_PARALLEL_MIN_FLOP = 1 << 28
+"""fp32 / fp64 plan executions of at least this many FLOP (2 x multiply-adds) run their
+pattern groups on several host threads on CPU (below it the hand-off costs more than it
+saves; the training steps of the small model stay below it)."""
+
+_host_pool: dict[int, ThreadPoolExecutor] = {}
+os.register_at_fork(after_in_child=_host_pool.clear)  # a forked child has none of the threads
+
+
+def _host_parts(plan: _Plan, cin: int, cout: int, feats: Tensor) -> list[list[int]] | None:
+    """Pattern groups split into contiguous parts of about equal work, one per intra-op thread,
+    or None to run them in the calling thread.
+
+    Why: the groups' GEMMs are too small for MKL to use a second core well (measured: the
+    2-thread forward was barely faster than the 1-thread one), while independent groups on
+    separate cores scale. Each part runs its GEMMs single-threaded, so every product is
+    computed exactly as at 1 thread: results stay bitwise equal for any thread count. Half
+    precision keeps oneDNN's own threading (it scales; single-threaded parts measured slower).
+    """
+    threads = torch.get_num_threads()
+    if feats.device.type != "cpu" or _is_half(feats.dtype) or threads < 2 or len(plan.groups) < 2:
+        return None
+    work = [g.rows * g.s for g in plan.groups]
+    if 2 * sum(work) * cin * cout < HOST_PARALLEL_MIN_FLOP:
+        return None
+    parts: list[list[int]] = [[] for _ in range(threads)]
+    total, acc = sum(work), 0
+    for gi, w in enumerate(work):
+        parts[min(threads - 1, acc * threads // total)].append(gi)
+        acc += w
+    parts = [p for p in parts if p]
+    return parts if len(parts) > 1 else None
+
+
+def _on_host_threads(tasks: list) -> None:
+    """Run ``tasks`` (callables) on a pool of host threads, each with single-threaded torch
+    ops and without autograd (grad mode is per thread; plan execution never records a graph),
+    and restore the caller's intra-op thread count afterwards."""
+    threads = torch.get_num_threads()
+    pool = _host_pool.get(len(tasks))
+    if pool is None:
+        pool = _host_pool[len(tasks)] = ThreadPoolExecutor(len(tasks), thread_name_prefix="insconv-conv")
+
+    def single(task):
+        torch.set_num_threads(1)
+        with torch.no_grad():
+            task()
+
+    try:
+        for f in [pool.submit(single, t) for t in tasks]:
+            f.result()
+    finally:
+        torch.set_num_threads(threads)
+
+
 _workspace = threading.local()
 
 
@@ -288,23 +345,15 @@ def release_workspace() -> None:
     _workspace.buffers = {}
 
 
-def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
-    """Plan execution: ``[n_in, C_in] -> [n_out, C_out]`` (no autograd, dtype of ``feats``).
-
-    ``weight`` ``[K, C_in, C_out]`` may be a non-contiguous view (the transposed weights of
-    the backward pass): only small per-group copies of it are made.
-    """
+def _run_groups(feats: Tensor, weight: Tensor, plan: _Plan, outp: Tensor, group_ids) -> None:
+    """The dense pattern groups ``group_ids`` of :func:`_run`, written into their plan rows of
+    ``outp`` (disjoint for distinct groups, so groups may run on different host threads)."""
     cin, cout = weight.shape[1], weight.shape[2]
     dev, dt = feats.device, feats.dtype
-    if cin == 0 or cout == 0 or plan.n_in == 0 or plan.n_out == 0:
-        return torch.zeros(plan.n_out, cout, dtype=dt, device=dev)
-    if plan.rows is None:
-        outp = None
-    else:
-        outp = _plan_order_buffer(plan.n_out, cout, dt, dev)
     half_cpu = _is_half(dt) and dev.type == "cpu"
     gbuf = None
-    for gi, g in enumerate(plan.groups):
+    for gi in group_ids:
+        g = plan.groups[gi]
         width = g.s * cin
         wg = weight.index_select(0, g.offsets).reshape(width, cout)
         step = _chunk_rows(width, dt, dev)
@@ -325,6 +374,27 @@ def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
                 outp[first : first + r] = res[:r]
             else:
                 _mm(buf.view(r, width), wg, outp[first : first + r])
+
+
+def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
+    """Plan execution: ``[n_in, C_in] -> [n_out, C_out]`` (no autograd, dtype of ``feats``).
+
+    ``weight`` ``[K, C_in, C_out]`` may be a non-contiguous view (the transposed weights of
+    the backward pass): only small per-group copies of it are made.
+    """
+    cin, cout = weight.shape[1], weight.shape[2]
+    dev, dt = feats.device, feats.dtype
+    if cin == 0 or cout == 0 or plan.n_in == 0 or plan.n_out == 0:
+        return torch.zeros(plan.n_out, cout, dtype=dt, device=dev)
+    if plan.rows is None:
+        outp = None
+    else:
+        outp = _plan_order_buffer(plan.n_out, cout, dt, dev)
+    parts = _host_parts(plan, cin, cout, feats)
+    if parts is None:
+        _run_groups(feats, weight, plan, outp, range(len(plan.groups)))
+    else:
+        _on_host_threads([lambda gis=gis: _run_groups(feats, weight, plan, outp, gis) for gis in parts])
     if plan.dense_rows < plan.n_out:
         acc_dt = _acc_dtype(dt)
         n_left = plan.n_out - plan.dense_rows
