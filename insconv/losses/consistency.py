@@ -15,8 +15,8 @@ unstable: a systematic offset between partial and complete embeddings cannot be 
 parameter that moves every embedding alike (the embedding head's bias, a common feature
 direction), yet the detached loss keeps pushing such parameters the same way every step, and
 Adam turns that into a steady drift. Measured on the main job (80 epochs): embedding norm 266
-with detached targets against ~2 without (``val/disc_reg`` 268 vs 1.9), val mIoU 10.6 % against
-the symmetric variant's higher figure, and online instance fusion, which compares embeddings
+with detached targets against ~2 without (``val/disc_reg`` 268 vs 2.2), val mIoU 10.6 % against
+16.5 % for the symmetric variant, and online instance fusion, which compares embeddings
 by ``exp(-d^2)``, failed on the drifted network. The symmetric loss is invariant to a common
 offset, so that gradient vanishes. ``detach_complete=True`` keeps the detached variant.
 """
