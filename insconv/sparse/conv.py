@@ -43,8 +43,7 @@ MIN_PLAN_PAIRS = 4096
 MAX_PATTERN_OFFSETS = 62
 """Pattern grouping needs one bit per offset in an int64 (k <= 3 kernels; k = 5 is per-offset)."""
 CPU_CHUNK_BYTES = 1 << 22
-"""Bytes of one gathered chunk on CPU (half of it per core at 2 threads: about one core's L2;
-measured best of 512 KiB - 4 MiB on the reference room)."""
+"""Bytes of one gathered chunk on CPU (measured best of 512 KiB - 4 MiB on the reference room)."""
 CUDA_CHUNK_BYTES = 1 << 28
 CPU_MAX_REDUCTION = 768
 """Longest reduction per fp32 / fp64 BLAS call on CPU, for GEMMs of >= 16 rows and >= 2 columns.
