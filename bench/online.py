@@ -37,6 +37,7 @@ from insconv.data.scene import InMemorySequence
 from insconv.data.trajectory import generate_trajectory
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
+from insconv.online.instance_fusion import InstanceFusion
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig, ScenePrediction
 from insconv.online.runner import evaluate_prediction, parse_method
 from insconv.online.sources import (
@@ -61,7 +62,8 @@ def build(args, voxel: float, label: str) -> OnlinePipeline:
     min_size = max(3, int(round(50 * (0.05 / voxel) ** 2)))
     return OnlinePipeline(cfg, IncrementalNetwork(net, reference=plain),
                           ReconstructionConfig(voxel_size=voxel),
-                          clusterer=InstanceClusterer(min_size=min_size))
+                          clusterer=InstanceClusterer(min_size=min_size),
+                          instance_fusion=InstanceFusion(contact_radius=args.contact_radius))
 
 
 def full_prediction(pipe: OnlinePipeline, out, order, clusters) -> ScenePrediction:
@@ -143,6 +145,8 @@ def main() -> None:
     ap.add_argument("--artifact", default=None, help="exported model (insconv.incremental.load)")
     ap.add_argument("--min-region-size", type=int, default=10)
     ap.add_argument("--methods", nargs="+", default=["ins_np+unc"], help="incremental methods to time")
+    ap.add_argument("--contact-radius", type=lambda v: None if v == "none" else int(v), default=1,
+                    help="instance fusion contact gate in voxels ('none': the paper's rule)")
     ap.add_argument("--quick", action="store_true", help="30 frames at 5 cm")
     args = ap.parse_args()
     if args.quick:
@@ -158,7 +162,8 @@ def main() -> None:
 
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
-          f"refresh every {args.refresh_every}, full timed every {args.full_every} frames")
+          f"refresh every {args.refresh_every}, full timed every {args.full_every} frames, "
+          f"fusion contact radius {args.contact_radius}")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")
     rows = [r for v in args.voxels for r in run(args, v, seq, labeler)]

@@ -454,9 +454,9 @@ class IncSubMConv(StoredOp):
             ctx.recorder.record(self, ctx, msg, geo)
         parts, table, hat = [msg.delta], geo.pos, geo.hat
         if ctx.mode == "ins_np" and geo.pos_np is not None and self.neighbour_active:
-            d_m = self.neighbour.estimate(src.value_prev(ctx, rows), src.value_prev(ctx, geo.shell),
-                                          msg.delta, geo.np_m, geo.np_n)
-            parts.append(d_m.to(msg.delta.dtype))
+            d_m = self.neighbour.estimate(src.value_prev(ctx, rows), msg.delta, geo.np_m, geo.np_n,
+                                          geo.shell.numel())
+            parts.append(d_m)
             table, hat = geo.pos_np, geo.hat_np
         tables = [table]
         if hat is not None:

@@ -47,37 +47,41 @@ class NeighbourWeights:
     def to(self, dtype: torch.dtype | None = None, device=None) -> NeighbourWeights:
         return NeighbourWeights(*(t.to(device=device, dtype=dtype) for t in (self.weight, self.bias, self.gamma)))
 
-    def estimate(self, x_n: Tensor, x_m: Tensor, d_n: Tensor, m_idx: Tensor, n_idx: Tensor) -> Tensor:
-        """Residual estimates ``[Q, C]`` at ``Q`` unchanged sites.
+    def estimate(self, x_n: Tensor, d_n: Tensor, m_idx: Tensor, n_idx: Tensor, num_sites: int) -> Tensor:
+        """Residual estimates ``[Q, C]`` at ``Q = num_sites`` unchanged sites.
 
         x_n ``[P, C]`` / d_n ``[P, C]``: previous inputs and residuals of the changed sites;
-        x_m ``[Q, C]``: previous inputs of the unchanged sites; ``(m_idx, n_idx)`` ``[E]``: the
-        neighbour pairs (every ``m`` has at least one).
+        ``(m_idx, n_idx)`` ``[E]``: the neighbour pairs (every ``m`` in ``0..Q-1`` has at least
+        one). The unchanged sites' own inputs and ``bias`` cancel in the softmax (module notes).
         """
-        return self.gamma * _weighted_sum(self.weight, self.bias, x_n, x_m, d_n, m_idx, n_idx)
+        return self.gamma * _weighted_sum(self.weight, x_n, d_n, m_idx, n_idx, num_sites)
 
 
-def _weighted_sum(w: Tensor, b: Tensor, x_n: Tensor, x_m: Tensor, d_n: Tensor,
-                  m_idx: Tensor, n_idx: Tensor) -> Tensor:
-    q = x_m.shape[0]
-    s = (x_m @ w)[m_idx] - (x_n @ w)[n_idx] + b
-    smax = torch.full((q,), float("-inf"), dtype=s.dtype, device=s.device)
-    smax = smax.scatter_reduce(0, m_idx, s.detach(), reduce="amax")
-    e = torch.exp(s - smax[m_idx])
-    den = torch.zeros(q, dtype=s.dtype, device=s.device).index_add(0, m_idx, e)
-    a = e / den[m_idx]
-    return torch.zeros(q, d_n.shape[1], dtype=d_n.dtype, device=d_n.device).index_add(
-        0, m_idx, a[:, None].to(d_n.dtype) * d_n[n_idx])
+def _weighted_sum(w: Tensor, x_n: Tensor, d_n: Tensor, m_idx: Tensor, n_idx: Tensor, q: int) -> Tensor:
+    """``sum_n softmax_n(l(x_m - x_n)) d_n`` per unchanged site ``[Q, C]``.
+
+    ``l(x_m)`` and the bias are the same for every ``n`` of one ``m``, so they cancel in the
+    softmax: each changed site carries one weight ``exp(-(x_n w) + c)`` (``c`` = one shift for
+    the layer, exponents clamped at -80 so no group's sum underflows), and numerator and
+    denominator of every group come from one gather and one ``index_add`` of ``[E, C + 1]``
+    rows. The weights are computed in float32 at least; the result has ``d_n``'s dtype.
+    """
+    c = d_n.shape[1]
+    acc = torch.promote_types(d_n.dtype, torch.float32)
+    v = -(x_n.to(acc) @ w.to(acc))
+    e = torch.exp((v - v.max().detach()).clamp(min=-80.0)) if v.numel() else v
+    rows = torch.cat([e[:, None] * d_n.to(acc), e[:, None]], dim=1)
+    sums = torch.zeros(q, c + 1, dtype=acc, device=d_n.device).index_add(0, m_idx, rows[n_idx])
+    return (sums[:, :c] / sums[:, c:]).to(d_n.dtype)
 
 
 @dataclass
 class NPSamples:
-    """Calibration samples of one layer: changed sites (x_n, d_n ``[P, C]``), unchanged
-    sites (x_m, true residual t_m ``[Q, C]``), neighbour pairs (m_idx, n_idx ``[E]``)."""
+    """Calibration samples of one layer: changed sites (x_n, d_n ``[P, C]``), the true
+    residuals of the unchanged sites (t_m ``[Q, C]``), neighbour pairs (m_idx, n_idx ``[E]``)."""
 
     x_n: Tensor
     d_n: Tensor
-    x_m: Tensor
     t_m: Tensor
     m_idx: Tensor
     n_idx: Tensor
@@ -90,16 +94,16 @@ class NPSamples:
             mi.append(s.m_idx + qo)
             ni.append(s.n_idx + po)
             po += s.x_n.shape[0]
-            qo += s.x_m.shape[0]
+            qo += s.t_m.shape[0]
         return NPSamples(torch.cat([s.x_n for s in items]), torch.cat([s.d_n for s in items]),
-                         torch.cat([s.x_m for s in items]), torch.cat([s.t_m for s in items]),
+                         torch.cat([s.t_m for s in items]),
                          torch.cat(mi), torch.cat(ni))
 
 
-def _subsample(x_n: Tensor, d_n: Tensor, x_m: Tensor, t_m: Tensor, m_idx: Tensor, n_idx: Tensor,
+def _subsample(x_n: Tensor, d_n: Tensor, t_m: Tensor, m_idx: Tensor, n_idx: Tensor,
                max_sites: int, gen: torch.Generator) -> NPSamples:
     """Keep at most ``max_sites`` unchanged sites (random, seeded) and the changed sites they use."""
-    q = x_m.shape[0]
+    q = t_m.shape[0]
     if q > max_sites:
         keep = torch.zeros(q, dtype=torch.bool)
         keep[torch.randperm(q, generator=gen)[:max_sites]] = True
@@ -107,10 +111,10 @@ def _subsample(x_n: Tensor, d_n: Tensor, x_m: Tensor, t_m: Tensor, m_idx: Tensor
         remap = torch.cumsum(keep, 0) - 1
         sel = keep[m_idx]
         m_idx, n_idx = remap[m_idx[sel]], n_idx[sel]
-        x_m, t_m = x_m[keep], t_m[keep]
+        t_m = t_m[keep]
     used, n_idx = torch.unique(n_idx, return_inverse=True)
-    return NPSamples(x_n[used].detach().cpu(), d_n[used].detach().cpu(), x_m.detach().cpu(),
-                     t_m.detach().cpu(), m_idx.cpu(), n_idx.cpu())
+    return NPSamples(x_n[used].detach().cpu(), d_n[used].detach().cpu(), t_m.detach().cpu(),
+                     m_idx.cpu(), n_idx.cpu())
 
 
 @dataclass
@@ -166,8 +170,8 @@ class CalibrationRecorder:
         zero = torch.zeros((), dtype=msg.delta.dtype, device=msg.delta.device)
         t_m = torch.where((pr_m >= 0)[:, None], msg.delta[pr_m.clamp(min=0)], zero)
         src = op.srcs[0]
-        return _subsample(src.value_prev(ctx, s), msg.delta[pr_n], src.value_prev(ctx, m), t_m,
-                          m_idx, pm[m_idx, j], self.max_sites, self._gen)
+        return _subsample(src.value_prev(ctx, s), msg.delta[pr_n], t_m, m_idx, pm[m_idx, j],
+                          self.max_sites, self._gen)
 
     def _record_on_policy(self, op, ctx, msg, geo) -> NPSamples | None:
         if self.reference is None:
@@ -180,7 +184,7 @@ class CalibrationRecorder:
         ref_src = ref.ssc_layers[op.name].srcs[0]
         quiet = type(ctx)(ref.pyr, "exact", ref.up_rule)
         t_m = ref_src.value_prev(quiet, geo.shell) - x_m
-        return _subsample(src.value_prev(ctx, msg.rows), msg.delta, x_m, t_m, geo.np_m, geo.np_n,
+        return _subsample(src.value_prev(ctx, msg.rows), msg.delta, t_m, geo.np_m, geo.np_n,
                           self.max_sites, self._gen)
 
 
@@ -198,13 +202,12 @@ def fit_neighbour_weights(samples: NPSamples, steps: int = 200, lr: float = 0.05
     with the paper's untrained rule (``l = 0``, ``gamma = 1``) and with the fitted weights.
     """
     s = NPSamples(*(t.to(torch.float64) if t.is_floating_point() else t for t in (
-        samples.x_n, samples.d_n, samples.x_m, samples.t_m, samples.m_idx, samples.n_idx)))
-    c = s.x_n.shape[1]
+        samples.x_n, samples.d_n, samples.t_m, samples.m_idx, samples.n_idx)))
+    c, q = s.x_n.shape[1], s.t_m.shape[0]
     zero = torch.zeros(c, dtype=torch.float64)
-    b = torch.zeros((), dtype=torch.float64)
     target_energy = float((s.t_m**2).sum())
     mse_none = _mse(torch.zeros_like(s.t_m), s.t_m)
-    uniform = _weighted_sum(zero, b, s.x_n, s.x_m, s.d_n, s.m_idx, s.n_idx)
+    uniform = _weighted_sum(zero, s.x_n, s.d_n, s.m_idx, s.n_idx, q)
     mse_uniform = _mse(uniform, s.t_m)
 
     def gain(est: Tensor) -> Tensor:
@@ -218,20 +221,20 @@ def fit_neighbour_weights(samples: NPSamples, steps: int = 200, lr: float = 0.05
         opt = torch.optim.Adam([w], lr=lr)
         for _ in range(steps):
             opt.zero_grad()
-            est = _weighted_sum(w, b, s.x_n, s.x_m, s.d_n, s.m_idx, s.n_idx)
+            est = _weighted_sum(w, s.x_n, s.d_n, s.m_idx, s.n_idx, q)
             loss = ((gain(est) * est - s.t_m) ** 2).sum() / target_energy
             loss.backward()
             opt.step()
     with torch.no_grad():
-        est = _weighted_sum(w, b, s.x_n, s.x_m, s.d_n, s.m_idx, s.n_idx)
+        est = _weighted_sum(w, s.x_n, s.d_n, s.m_idx, s.n_idx, q)
         g = gain(est)
         mse_fit = _mse(g * est, s.t_m)
     report = {
-        "unchanged_sites": int(s.x_m.shape[0]), "changed_sites": int(s.x_n.shape[0]),
+        "unchanged_sites": int(s.t_m.shape[0]), "changed_sites": int(s.x_n.shape[0]),
         "pairs": int(s.m_idx.numel()), "mse_without": mse_none, "mse_uniform": mse_uniform,
         "mse_fitted": mse_fit, "gamma": float(g),
         "relative_fitted": (mse_fit / mse_none) if mse_none > 0 else None,
         "relative_uniform": (mse_uniform / mse_none) if mse_none > 0 else None,
     }
-    weights = NeighbourWeights(w.detach().to(dtype), b.to(dtype), g.detach().to(dtype))
+    weights = NeighbourWeights(w.detach().to(dtype), torch.zeros((), dtype=dtype), g.detach().to(dtype))
     return weights, report

@@ -13,6 +13,14 @@ with ``O(g, j)`` the number of voxels of ``j`` currently owned by ``g`` and ``N`
 current instance ``j`` (``overlap_norm="current"``, the paper's definition) or of ``g``
 (``overlap_norm="global"``).
 
+Contact gate (``contact_radius = r``, not in the paper): ``j`` may only match a ``g`` that owns a
+voxel within ``r`` voxels (Chebyshev distance) of a voxel of ``j``; ``None`` lets every ``g``
+compete (the paper's rule). Without it, ``S > alpha`` holds for any two instances whose mean
+embeddings are closer than ``sqrt(-ln alpha) = 0.66``, wherever they are: with a network whose
+embeddings do not separate every pair of objects of a room, spatially disjoint objects (two
+chairs) fuse into one instance, which the per-frame clustering had kept apart by connectivity.
+Voxel keys are those of :func:`insconv.sparse.coords.pack_keys` (neighbours by key arithmetic).
+
 Rules of one :meth:`InstanceFusion.update`, in order:
 
 1. Matching: pairs ``(g, j)`` with ``S > alpha`` are visited by decreasing ``S`` (ties: lower
@@ -45,6 +53,7 @@ import torch
 from torch import Tensor
 
 from insconv.online._keys import as_tensor, check_keys, insert, lookup, query_keys
+from insconv.sparse.coords import SPATIAL_BITS
 
 IGNORE_LABEL = -100
 
@@ -95,6 +104,8 @@ class InstanceFusion:
             above which the instance is merged into it.
         release_unassigned: voxels updated with instance id 0 leave their instance.
         min_instance_size: instances smaller than this after an update are removed.
+        contact_radius: voxels (Chebyshev) within which a global instance must own a voxel to
+            be matched; None: no spatial gate (the paper).
     """
 
     def __init__(
@@ -105,6 +116,7 @@ class InstanceFusion:
         merge_ratio: float = 0.5,
         release_unassigned: bool = True,
         min_instance_size: int = 1,
+        contact_radius: int | None = 1,
     ) -> None:
         if not 0.0 <= float(alpha):
             raise ValueError(f"alpha must be >= 0, got {alpha}")
@@ -116,12 +128,15 @@ class InstanceFusion:
             raise ValueError(f"merge_ratio must lie in [0.5, 1), got {merge_ratio}")
         if int(min_instance_size) < 1:
             raise ValueError(f"min_instance_size must be >= 1, got {min_instance_size}")
+        if contact_radius is not None and int(contact_radius) < 0:
+            raise ValueError(f"contact_radius must be >= 0 or None, got {contact_radius}")
         self.alpha = float(alpha)
         self.num_classes = int(num_classes)
         self.overlap_norm = overlap_norm
         self.merge_ratio = float(merge_ratio)
         self.release_unassigned = bool(release_unassigned)
         self.min_instance_size = int(min_instance_size)
+        self.contact_radius = None if contact_radius is None else int(contact_radius)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -241,6 +256,21 @@ class InstanceFusion:
             )
         return k, ids, u, lab
 
+    def _contact(self, keys: Tensor, ids: Tensor, kk: int, cap: int) -> Tensor:
+        """bool ``[cap, K]``: global slot ``g`` owns a voxel within ``contact_radius`` of a
+        voxel of current instance ``j``."""
+        r = self.contact_radius
+        steps = torch.arange(-r, r + 1, dtype=torch.int64)
+        delta = ((steps[:, None, None] << 2 * SPATIAL_BITS) + (steps[None, :, None] << SPATIAL_BITS)
+                 + steps[None, None, :]).view(-1)
+        member = ids > 0
+        near = (keys[member][:, None] + delta[None, :]).view(-1)
+        j = (ids[member] - 1).repeat_interleave(delta.numel())
+        pos, found = lookup(self._keys, near)
+        out = torch.zeros(cap, kk, dtype=torch.bool)
+        out[self._owner[pos[found]], j[found]] = True
+        return out
+
     def update(self, keys, instance_ids, means, voxel_labels) -> FusionStep:
         """Fuse one frame's instances.
 
@@ -290,6 +320,8 @@ class InstanceFusion:
                 norm = self._size[alive_ids].clamp(min=1).to(torch.float32).unsqueeze(1)
             sim = (1.0 + overlap / (2.0 * norm)) * torch.exp(-d2)
             sim[:, n_j == 0] = -1.0
+            if self.contact_radius is not None:
+                sim[~self._contact(keys, ids, kk, cap)[alive_ids]] = -1.0
             rows, cols = torch.nonzero(sim > self.alpha, as_tuple=True)
             cand = sorted(
                 zip((-sim[rows, cols]).tolist(), alive_ids[rows].tolist(), cols.tolist())

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from insconv.online.instance_fusion import InstanceFusion
+from insconv.sparse.coords import pack_keys
 
 
 def frame(instances, extra_keys=(), label=5):
@@ -114,13 +115,40 @@ def test_split_two_current_instances_of_one_global_instance():
 
 
 def test_split_piece_takes_its_next_best_global_instance():
-    f = InstanceFusion()
+    f = InstanceFusion(contact_radius=None)  # the paper's rule: g2 competes although far away
     f.update(*frame([(range(0, 20), (0.5, 0.0)), (range(40, 50), (1.3, 0.0))]))
     # piece 2 (mean 1.0) prefers g1 (S = 1.5 exp(-0.25) = 1.17) over g2 (exp(-0.09) = 0.91),
     # but g1 goes to piece 1 and piece 2 is incompatible with it -> piece 2 joins g2
     step = f.update(*frame([(range(0, 10), (0.0, 0.0)), (range(10, 20), (1.0, 0.0))]))
     assert step.assignment.tolist() == [1, 2] and not step.created.any()
     assert members(f, 2) == set(range(10, 20)) | set(range(40, 50))
+
+
+def _grid_keys(points):
+    """pack_keys of (0, x, y, z) voxels."""
+    return pack_keys(torch.tensor([[0, *p] for p in points], dtype=torch.int32)).tolist()
+
+
+def test_contact_gate_keeps_disjoint_objects_with_close_embeddings_apart():
+    box_a = [(x, y, 0) for x in range(3) for y in range(3)]
+    far = [(x + 10, y, 0) for x, y, _ in box_a]  # 8 voxels of empty space between them
+    near = [(x + 3, y, 0) for x, y, _ in box_a]  # touches box_a (Chebyshev distance 1)
+    gap2 = [(x + 4, y, 0) for x, y, _ in box_a]  # distance 2
+    # same mean embedding: S = exp(0) = 1 > 0.65 everywhere without the gate
+    for radius, piece, expect in ((None, far, 1), (1, far, 2), (1, near, 1), (1, gap2, 2), (2, gap2, 1),
+                                  (0, near, 2)):
+        f = InstanceFusion(contact_radius=radius)
+        f.update(*frame([(_grid_keys(box_a), (0.0, 0.0))]))
+        step = f.update(*frame([(_grid_keys(piece), (0.0, 0.0))]))
+        assert step.assignment.tolist() == [expect], (radius, piece[0])
+    # overlap still matches at radius 0; a frame's second piece joins only a global instance it touches
+    f = InstanceFusion(contact_radius=0)
+    f.update(*frame([(_grid_keys(box_a), (0.0, 0.0))]))
+    assert f.update(*frame([(_grid_keys(box_a[:4]), (0.3, 0.0))])).assignment.tolist() == [1]
+    g = InstanceFusion()
+    g.update(*frame([(_grid_keys(box_a), (0.0, 0.0))]))
+    step = g.update(*frame([(_grid_keys(near), (0.0, 0.0)), (_grid_keys(far), (0.05, 0.0))]))
+    assert step.assignment.tolist() == [1, 2] and step.created.tolist() == [False, True]
 
 
 def test_two_close_current_instances_join_one_global_instance():
@@ -276,6 +304,6 @@ def test_bad_state_inputs_raise():
     with pytest.raises(ValueError, match="labels"):
         f.force_majority_labels(torch.tensor([0, 1]), torch.tensor([1]))
     for kwargs in (dict(merge_ratio=0.4), dict(overlap_norm="x"), dict(alpha=-1.0),
-                   dict(num_classes=0), dict(min_instance_size=0)):
+                   dict(num_classes=0), dict(min_instance_size=0), dict(contact_radius=-1)):
         with pytest.raises(ValueError):
             InstanceFusion(**kwargs)
