@@ -57,7 +57,7 @@ def build(args, voxel: float, label: str) -> OnlinePipeline:
         model = InsConvNet(in_channels=3, m=32, levels=7, reps=2)
         plain = PlainNetwork(model)
         net = incremental_from_model(model, method)
-    cfg = PipelineConfig(method=method, uncertainty=unc, refresh_every=args.refresh_every,
+    cfg = PipelineConfig(method=method, uncertainty=unc, theta=args.theta, refresh_every=args.refresh_every,
                          drift_around_refresh=False)
     min_size = max(3, int(round(50 * (0.05 / voxel) ** 2)))
     return OnlinePipeline(cfg, IncrementalNetwork(net, reference=plain),
@@ -137,6 +137,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--full-every", type=int, default=10, help="time the full baseline every k frames")
     ap.add_argument("--refresh-every", type=int, default=100)
+    ap.add_argument("--theta", type=float, default=0.4, help="uncertainty threshold of the selection")
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--room-seed", type=int, default=0)
@@ -145,7 +146,7 @@ def main() -> None:
     ap.add_argument("--artifact", default=None, help="exported model (insconv.incremental.load)")
     ap.add_argument("--min-region-size", type=int, default=10)
     ap.add_argument("--methods", nargs="+", default=["ins_np+unc"], help="incremental methods to time")
-    ap.add_argument("--contact-radius", type=lambda v: None if v == "none" else int(v), default=1,
+    ap.add_argument("--contact-radius", type=lambda v: None if v == "none" else int(v), default=None,
                     help="instance fusion contact gate in voxels ('none': the paper's rule)")
     ap.add_argument("--quick", action="store_true", help="30 frames at 5 cm")
     args = ap.parse_args()
@@ -162,7 +163,7 @@ def main() -> None:
 
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
-          f"refresh every {args.refresh_every}, full timed every {args.full_every} frames, "
+          f"theta {args.theta}, refresh every {args.refresh_every}, full timed every {args.full_every} frames, "
           f"fusion contact radius {args.contact_radius}")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")

@@ -42,7 +42,7 @@ instance_fusion:
   merge_ratio: 0.5
   release_unassigned: true
   min_instance_size: 1
-  contact_radius: 1           # voxels: match only global instances touching the current one (null: the paper, any)
+  contact_radius: null        # paper: any instance may match; k: only those owning a voxel within k voxels
 
 semantic_fusion:
   _target_: insconv.online.semantic_fusion.SemanticFusion

@@ -13,12 +13,12 @@ with ``O(g, j)`` the number of voxels of ``j`` currently owned by ``g`` and ``N`
 current instance ``j`` (``overlap_norm="current"``, the paper's definition) or of ``g``
 (``overlap_norm="global"``).
 
-Contact gate (``contact_radius = r``, not in the paper): ``j`` may only match a ``g`` that owns a
-voxel within ``r`` voxels (Chebyshev distance) of a voxel of ``j``; ``None`` lets every ``g``
-compete (the paper's rule). Without it, ``S > alpha`` holds for any two instances whose mean
-embeddings are closer than ``sqrt(-ln alpha) = 0.66``, wherever they are: with a network whose
-embeddings do not separate every pair of objects of a room, spatially disjoint objects (two
-chairs) fuse into one instance, which the per-frame clustering had kept apart by connectivity.
+Optional contact gate (``contact_radius = r``, not in the paper): ``j`` may only match a ``g``
+that owns a voxel within ``r`` voxels (Chebyshev distance) of a voxel of ``j``; ``None`` (the
+default) lets every ``g`` compete (the paper's rule). Under the paper's rule ``S > alpha`` holds
+for any two instances whose mean embeddings are closer than ``sqrt(-ln alpha) = 0.66``, wherever
+they are, so a network whose embeddings do not separate two look-alike objects of a room fuses
+them although the per-frame clustering kept them apart by connectivity.
 Voxel keys are those of :func:`insconv.sparse.coords.pack_keys` (neighbours by key arithmetic).
 
 Rules of one :meth:`InstanceFusion.update`, in order:
@@ -116,7 +116,7 @@ class InstanceFusion:
         merge_ratio: float = 0.5,
         release_unassigned: bool = True,
         min_instance_size: int = 1,
-        contact_radius: int | None = 1,
+        contact_radius: int | None = None,
     ) -> None:
         if not 0.0 <= float(alpha):
             raise ValueError(f"alpha must be >= 0, got {alpha}")

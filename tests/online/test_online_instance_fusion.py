@@ -115,7 +115,7 @@ def test_split_two_current_instances_of_one_global_instance():
 
 
 def test_split_piece_takes_its_next_best_global_instance():
-    f = InstanceFusion(contact_radius=None)  # the paper's rule: g2 competes although far away
+    f = InstanceFusion()  # the paper's rule: g2 competes although far away
     f.update(*frame([(range(0, 20), (0.5, 0.0)), (range(40, 50), (1.3, 0.0))]))
     # piece 2 (mean 1.0) prefers g1 (S = 1.5 exp(-0.25) = 1.17) over g2 (exp(-0.09) = 0.91),
     # but g1 goes to piece 1 and piece 2 is incompatible with it -> piece 2 joins g2
@@ -145,7 +145,7 @@ def test_contact_gate_keeps_disjoint_objects_with_close_embeddings_apart():
     f = InstanceFusion(contact_radius=0)
     f.update(*frame([(_grid_keys(box_a), (0.0, 0.0))]))
     assert f.update(*frame([(_grid_keys(box_a[:4]), (0.3, 0.0))])).assignment.tolist() == [1]
-    g = InstanceFusion()
+    g = InstanceFusion(contact_radius=1)
     g.update(*frame([(_grid_keys(box_a), (0.0, 0.0))]))
     step = g.update(*frame([(_grid_keys(near), (0.0, 0.0)), (_grid_keys(far), (0.05, 0.0))]))
     assert step.assignment.tolist() == [1, 2] and step.created.tolist() == [False, True]
