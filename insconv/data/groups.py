@@ -263,12 +263,18 @@ def scene_positions(scene: Scene) -> np.ndarray:
     return scene.coords.astype(np.float64)
 
 
+def color_feature(colors: np.ndarray) -> np.ndarray:
+    """Network colour input float32 ``[N, 3]`` in ``[-1, 1]`` from 0..255 colours ``[N, 3]``
+    (training and the online pipeline share it)."""
+    return np.asarray(colors, dtype=np.float32) / 127.5 - 1.0
+
+
 def scene_features(scene: Scene, features: Sequence[str], transform: GroupTransform) -> np.ndarray:
     """Input features float32 [N, C]: colour in [-1, 1] (jittered), normals (rotated), tsdf."""
     cols = []
     for f in features:
         if f == "color":
-            cols.append(transform.colors(scene.colors) / 127.5 - 1.0)
+            cols.append(color_feature(transform.colors(scene.colors)))
         elif f == "normal":
             if scene.normals is None:
                 raise ValueError(f"scene {scene.name!r}: feature 'normal' requested but the scene has no normals")

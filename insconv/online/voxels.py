@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from insconv.data.groups import color_feature
 from insconv.online._keys import insert, lookup
 from insconv.sparse.coords import pack_keys
 
@@ -45,7 +46,7 @@ def make_features(names: Sequence[str], colors: np.ndarray, tsdf: np.ndarray) ->
     cols = []
     for name in names:
         if _check_name(name) == "color":
-            cols.append(colors.astype(np.float32) / 127.5 - 1.0)
+            cols.append(color_feature(colors))
         else:
             cols.append(tsdf.astype(np.float32)[:, None])
     if not cols:
