@@ -115,6 +115,9 @@ def run(args, voxel: float, seq: InMemorySequence, labeler) -> list[dict]:
             t2 = time.perf_counter()
             full_net.append(t1 - t0)
             full_joint.append(t2 - t0)
+    full_metrics = None  # the final scene's offline result, shared by every row
+    if args.artifact:
+        full_metrics = evaluate_prediction(full_prediction(ref, out, order, clusters), args.min_region_size)
     rows = []
     for label, pipe in pipes.items():
         st = stats[label]
@@ -126,7 +129,7 @@ def run(args, voxel: float, seq: InMemorySequence, labeler) -> list[dict]:
         }  # fmt: skip
         if args.artifact:
             r["ins_metrics"] = evaluate_prediction(pipe.predictions(), args.min_region_size)
-            r["full_metrics"] = evaluate_prediction(full_prediction(ref, out, order, clusters), args.min_region_size)
+            r["full_metrics"] = full_metrics
         rows.append(r)
     return rows
 

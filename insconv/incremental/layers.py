@@ -603,11 +603,7 @@ class IncBatchNorm(IncOp):
 
     def _affine(self, ctx: StepContext, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         """``(scale, shift)`` ``[C]`` each, looked up once per step."""
-        key = (id(self), dtype)
-        hit = ctx.constants.get(key)
-        if hit is None:
-            hit = ctx.constants[key] = self._compute_affine(dtype)
-        return hit
+        return _cached(ctx.constants, (id(self), dtype), lambda: self._compute_affine(dtype))
 
     def _compute_affine(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         m = self.module
