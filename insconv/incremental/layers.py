@@ -263,6 +263,15 @@ def _padded_index(table: Tensor, pad: int) -> Tensor:
     return torch.where(table >= 0, table, pad).view(-1)
 
 
+def _pair_counts(tables: list[Tensor]) -> tuple[int, int]:
+    """Pairs in ``tables [n_out, K]`` and offsets with at least one pair."""
+    valid = [t >= 0 for t in tables]
+    used = valid[0].any(0)
+    for v in valid[1:]:
+        used |= v.any(0)
+    return int(sum(int(v.sum()) for v in valid)), int(used.sum())
+
+
 def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, Tensor, list[int], list[int]]:
     """Pairs of all ``tables [n_out, K]`` sorted by offset, without the first table's
     ``identity`` column: input positions ``[P]``, output positions ``[P]``, the non-empty
@@ -290,26 +299,55 @@ def _pair_conv(z: Tensor, w: Tensor, pairs: tuple, n_out: int, identity: int | N
     in_idx, out_idx, ks, sizes = pairs
     g = z.index_select(0, in_idx)
     y = g.new_empty((g.shape[0], w.shape[2]))
-    wk = w.unbind(0)
     for gk, yk, k in zip(g.split(sizes), y.split(sizes), ks):
-        torch.mm(gk, wk[k], out=yk)
-    out = z.new_zeros((n_out, w.shape[2])) if identity is None else z[:n_out] @ wk[identity]
+        torch.mm(gk, w[k], out=yk)
+    out = z.new_zeros((n_out, w.shape[2])) if identity is None else z[:n_out] @ w[identity]
     return out.index_add_(0, out_idx, y)
 
 
 DENSE_WASTE_LIMIT = 1 << 22
 """Wasted multiply-adds (absent pairs x C_in x C_out) up to which a conv is one dense matmul."""
+ABSENT_WEIGHT_LIMIT = 1 << 14
+"""Weights of absent offsets (``(K - non-empty offsets) x C_in x C_out``) a dense matmul may
+read per GEMM the pair path would run (one per non-empty offset, plus its gather and
+scatter): tiny residual sets at the coarse levels touch a few of the 27 offsets, and reading
+all 27 weight slices (4-5 MB there) costs more than a few small GEMMs."""
+FEW_ROWS = 8
+"""Output rows up to which the dense matmul reads the weight as ``[C_out, K * C_in]``: for a
+handful of rows ``x @ W`` costs 1.2-2.5x ``F.linear(x, W^T)`` on CPU (one-off, M = 1-6,
+C = 96-192, weights not in cache); deep levels' residual sets are that small."""
 PAIR_CONV_MAX_PAIRS = 1 << 17
 """Pairs up to which a conv gathers all its pairs at once (larger: the engine's chunked plans)."""
 
 
-def table_conv(z: Tensor, weight: Tensor, tables: list[Tensor], identity: int | None = None,
+class ConvWeight:
+    """A conv weight ``[K, C_in, C_out]`` (shared with the model) and, on demand, its
+    ``[C_out, K * C_in]`` layout for :data:`FEW_ROWS` matmuls (a copy per dtype, rebuilt
+    when the weight changes: in place, or moved)."""
+
+    def __init__(self, weight: Tensor) -> None:
+        self.weight = weight
+        self._transposed: dict[torch.dtype, tuple[tuple, Tensor]] = {}
+
+    def transposed(self, dtype: torch.dtype) -> Tensor:
+        key = (self.weight._version, self.weight.data_ptr(), self.weight.device)
+        hit = self._transposed.get(dtype)
+        if hit is None or hit[0] != key:
+            k, cin, cout = self.weight.shape
+            wt = self.weight.detach().to(dtype).permute(2, 0, 1).reshape(cout, k * cin).contiguous()
+            hit = (key, wt)
+            self._transposed[dtype] = hit
+        return hit[1]
+
+
+def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], identity: int | None = None,
                cache: dict | None = None) -> Tensor:
     """``out[o] = sum_t sum_k z[t[o, k]] @ W_k`` over position tables ``t [n_out, K]`` into
-    ``z [N, C_in]`` (-1 = no input); weight ``[K, C_in, C_out]``.
+    ``z [N, C_in]`` (-1 = no input); weight ``[K, C_in, C_out]`` (or its :class:`ConvWeight`).
 
     Three paths by size: a dense gather ``[n_out, K * C_in]`` and one matmul while the absent
-    pairs cost at most :data:`DENSE_WASTE_LIMIT` multiply-adds; up to
+    pairs cost at most :data:`DENSE_WASTE_LIMIT` multiply-adds and the absent offsets'
+    weights at most :data:`ABSENT_WEIGHT_LIMIT` per GEMM saved; up to
     :data:`PAIR_CONV_MAX_PAIRS` pairs one gather of the pairs, one GEMM per non-empty offset
     and one scatter-add (measured 1.5-3x faster than the engine on residual sets); above it
     (full passes) the engine's chunked gather-GEMM-scatter. ``identity``: the first table's
@@ -319,17 +357,22 @@ def table_conv(z: Tensor, weight: Tensor, tables: list[Tensor], identity: int | 
     """
     n_out, k = tables[0].shape
     cin, n_in = z.shape[1], z.shape[0]
-    w = weight.to(z.dtype)
+    cw = weight if isinstance(weight, ConvWeight) else ConvWeight(weight)
+    w = cw.weight.to(z.dtype)
     if n_out == 0:
         return z.new_zeros((0, w.shape[2]))
     tkey = tuple(id(t) for t in tables)
-    n_pairs = _cached(cache, ("n_pairs", *tkey), lambda: int(sum(int((t >= 0).sum()) for t in tables)))
-    if (n_out * k - n_pairs) * cin * w.shape[2] <= DENSE_WASTE_LIMIT:
+    n_pairs, n_offsets = _cached(cache, ("n_pairs", *tkey), lambda: _pair_counts(tables))
+    per_offset = cin * w.shape[2]
+    if ((n_out * k - n_pairs) * per_offset <= DENSE_WASTE_LIMIT
+            and (k - n_offsets) * per_offset <= ABSENT_WEIGHT_LIMIT * (n_offsets + 2)):
         zp = torch.cat([z, z.new_zeros((1, cin))])
         g = None
         for t in tables:
             gi = zp.index_select(0, _cached(cache, ("padded", id(t), n_in), lambda t=t: _padded_index(t, n_in)))
             g = gi if g is None else g.add_(gi)
+        if n_out <= FEW_ROWS:
+            return F.linear(g.view(n_out, k * cin), cw.transposed(z.dtype))
         return g.view(n_out, k * cin) @ w.reshape(k * cin, -1)
     if n_pairs <= PAIR_CONV_MAX_PAIRS:
         pairs = _cached(cache, ("pairs", *tkey, identity), lambda: _offset_pairs(tables, identity))
@@ -423,6 +466,7 @@ class IncSubMConv(StoredOp):
     def __init__(self, module: nn.Module, src: IncOp, name: str, stage: str = "pre") -> None:
         super().__init__(name, src.level, module.out_channels, (src,))
         self.weight = module.weight
+        self.conv_weight = ConvWeight(module.weight)
         self.bias = module.bias
         self.kernel_size = module.kernel_size
         self.dilation = module.dilation
@@ -463,7 +507,7 @@ class IncSubMConv(StoredOp):
             tables.append(hat)
             parts.append(src.value_prev(ctx, geo.hat_rows))
         z = parts[0] if len(parts) == 1 else torch.cat(parts)
-        out = table_conv(z, self.weight, tables, geo.identity, geo.kmaps)
+        out = table_conv(z, self.conv_weight, tables, geo.identity, geo.kmaps)
         if self.bias is not None and geo.new_pos.numel():
             out[geo.new_pos] += self.bias.to(out.dtype)
         return self._emit(ctx, Msg(self.level, geo.out_rows, out))
@@ -485,12 +529,13 @@ class IncDownConv(StoredOp):
     def __init__(self, module: nn.Module, src: IncOp, name: str) -> None:
         super().__init__(name, src.level + 1, module.out_channels, (src,))
         self.weight = module.weight
+        self.conv_weight = ConvWeight(module.weight)
         self.bias = module.bias
 
     def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
         parents, table, kmaps = ctx.memo(("down", msg.level), [msg.rows],
                                          lambda: _down_geometry(ctx, msg.level, msg.rows))
-        out = table_conv(msg.delta, self.weight, [table], cache=kmaps)
+        out = table_conv(msg.delta, self.conv_weight, [table], cache=kmaps)
         out = _bias_on_new(ctx, out, self.level, parents, self.bias)
         return self._emit(ctx, Msg(self.level, parents, out))
 
@@ -507,6 +552,7 @@ class IncUpConv(StoredOp):
     def __init__(self, module: nn.Module, src: IncOp, name: str) -> None:
         super().__init__(name, src.level - 1, module.out_channels, (src,))
         self.weight = module.weight
+        self.conv_weight = ConvWeight(module.weight)
         self.bias = module.bias
         src.require_prev()
 
@@ -536,7 +582,7 @@ class IncUpConv(StoredOp):
                 hat[old, k[old]] = msg.rows.numel() + torch.searchsorted(u, prow[old])
                 parts.append(self.srcs[0].value_prev(ctx, u))
                 tables.append(hat)
-        out = table_conv(torch.cat(parts) if len(parts) > 1 else parts[0], self.weight, tables)
+        out = table_conv(torch.cat(parts) if len(parts) > 1 else parts[0], self.conv_weight, tables)
         out = _bias_on_new(ctx, out, lvl, out_rows, self.bias)
         return self._emit(ctx, Msg(lvl, out_rows, out))
 

@@ -11,6 +11,7 @@ from torch import nn
 
 from insconv.incremental import layers as inc_layers
 from insconv.incremental.layers import (
+    ConvWeight,
     IncAdd,
     IncBatchNorm,
     IncConcat,
@@ -155,27 +156,47 @@ def test_activation_without_ins_counterpart_raises():
         activation_fn(nn.Linear(2, 2))
 
 
-@pytest.mark.parametrize("path", [{"DENSE_WASTE_LIMIT": 1 << 60},
+DENSE = {"DENSE_WASTE_LIMIT": 1 << 60, "ABSENT_WEIGHT_LIMIT": 1 << 60}
+
+
+@pytest.mark.parametrize("path", [{**DENSE, "FEW_ROWS": -1},
+                                  {**DENSE, "FEW_ROWS": 1 << 30},
                                   {"DENSE_WASTE_LIMIT": -1},
+                                  {"ABSENT_WEIGHT_LIMIT": -1},
                                   {"DENSE_WASTE_LIMIT": -1, "PAIR_CONV_MAX_PAIRS": -1}],
-                         ids=["dense", "pairs", "engine"])
+                         ids=["dense", "dense_few_rows", "pairs", "pairs_absent_offsets", "engine"])
 @pytest.mark.parametrize("identity", [None, 13])
-def test_table_conv_paths_equal_reference(path, identity, monkeypatch):
+@pytest.mark.parametrize("n_out", [40, 3])
+def test_table_conv_paths_equal_reference(path, identity, n_out, monkeypatch):
     for name, value in path.items():
         monkeypatch.setattr(inc_layers, name, value)
     torch.manual_seed(0)
-    n_out, n_in, k = 40, 55, 27
+    n_in, k = 55, 27
     z, w = torch.randn(n_in, 5, dtype=DT), torch.randn(k, 5, 3, dtype=DT)
-    tables = [torch.where(torch.rand(n_out, k) < 0.3, torch.randint(0, n_in, (n_out, k)), -1) for _ in range(2)]
+    density = 0.3 if n_out > 3 else 0.05  # few rows: most offsets empty
+    tables = [torch.where(torch.rand(n_out, k) < density, torch.randint(0, n_in, (n_out, k)), -1) for _ in range(2)]
     if identity is not None:
         tables[0][:, identity] = torch.arange(n_out)
     ref = torch.zeros(n_out, 3, dtype=DT)
     for t in tables:
         for o, kk in (t >= 0).nonzero().tolist():
             ref[o] += z[t[o, kk]] @ w[kk]
-    cache = {}
+    cache, cw = {}, ConvWeight(w)
     for _ in range(2):  # built, then from the cache
         assert torch.allclose(table_conv(z, w, tables, identity, cache), ref, atol=TOL)
+        assert torch.allclose(table_conv(z, cw, tables, identity, cache), ref, atol=TOL)
+
+
+def test_conv_weight_transposed_follows_in_place_changes():
+    w = torch.randn(27, 4, 6, dtype=DT)
+    cw = ConvWeight(w)
+    want = w.permute(2, 0, 1).reshape(6, 27 * 4).clone()
+    assert torch.equal(cw.transposed(DT), want)
+    assert cw.transposed(DT) is cw.transposed(DT)  # kept
+    with torch.no_grad():
+        w.mul_(2)
+    assert torch.equal(cw.transposed(DT), 2 * want)  # rebuilt after the in-place change
+    assert cw.transposed(torch.float32).dtype == torch.float32
 
 
 @pytest.mark.parametrize("bias", [False, True])
