@@ -58,7 +58,7 @@ def build(args, voxel: float, label: str) -> OnlinePipeline:
         plain = PlainNetwork(model)
         net = incremental_from_model(model, method)
     cfg = PipelineConfig(method=method, uncertainty=unc, theta=args.theta, refresh_every=args.refresh_every,
-                         drift_around_refresh=False)
+                         context_radius=args.context_radius, drift_around_refresh=False)
     min_size = max(3, int(round(50 * (0.05 / voxel) ** 2)))
     return OnlinePipeline(cfg, IncrementalNetwork(net, reference=plain),
                           ReconstructionConfig(voxel_size=voxel),
@@ -141,6 +141,8 @@ def main() -> None:
     ap.add_argument("--full-every", type=int, default=10, help="time the full baseline every k frames")
     ap.add_argument("--refresh-every", type=int, default=100)
     ap.add_argument("--theta", type=float, default=0.4, help="uncertainty threshold of the selection")
+    ap.add_argument("--context-radius", type=int, default=PipelineConfig.context_radius,
+                    help="voxels within k voxels of the input join it (0: the paper's selection)")
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--room-seed", type=int, default=0)
@@ -166,7 +168,8 @@ def main() -> None:
 
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
-          f"theta {args.theta}, refresh every {args.refresh_every}, full timed every {args.full_every} frames, "
+          f"theta {args.theta}, context radius {args.context_radius}, refresh every {args.refresh_every}, "
+          f"full timed every {args.full_every} frames, "
           f"fusion contact radius {args.contact_radius}")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")

@@ -69,7 +69,9 @@ class PipelineConfig:
     method: one of :data:`METHODS`. uncertainty: uncertainty-guided selection (incremental
     methods only). theta: uncertainty threshold. surround_pixel_margin / surround_depth_margin:
     enlargement of the frustum in which uncertain voxels are added (image fraction / metres).
-    refresh_every: full refresh period in frames (0 = never). use_refresh_outputs: whether a
+    context_radius: ``ins`` / ``ins_np`` only: voxels within this many voxels (Chebyshev) of
+    the selected input join it with their current features, i.e. zero residual (0 = the
+    paper's selection; see docs/ONLINE.md). refresh_every: full refresh period in frames (0 = never). use_refresh_outputs: whether a
     refresh's full outputs replace the frame's outputs. block_size: edge of the ``blocks``
     method's blocks in voxels. force_majority: instance-majority semantic labels.
     drift_every: measure the error against a full forward every k processed frames
@@ -83,6 +85,7 @@ class PipelineConfig:
     theta: float = 0.4
     surround_pixel_margin: float = 0.25
     surround_depth_margin: float = 0.5
+    context_radius: int = 2
     refresh_every: int = 100
     use_refresh_outputs: bool = False
     block_size: int = 16
@@ -96,8 +99,8 @@ class PipelineConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if not 0.0 <= self.theta <= 1.0:
             raise ValueError(f"theta must lie in [0, 1], got {self.theta}")
-        if self.refresh_every < 0 or self.drift_every < 0:
-            raise ValueError("refresh_every and drift_every must be >= 0")
+        if self.refresh_every < 0 or self.drift_every < 0 or self.context_radius < 0:
+            raise ValueError("refresh_every, drift_every and context_radius must be >= 0")
         if self.block_size < 1:
             raise ValueError(f"block_size must be >= 1, got {self.block_size}")
 
@@ -121,6 +124,7 @@ class FrameRecord:
     num_new: int = 0
     num_input: int = 0
     num_added: int = 0
+    num_context: int = 0
     num_dropped: int = 0
     num_updated: int = 0
     num_instances: int = 0
@@ -331,6 +335,7 @@ class OnlinePipeline:
             rec.num_input = int(in_rows.numel())
             if sel is not None:
                 rec.num_added, rec.num_dropped = sel.num_added, sel.num_dropped
+                rec.num_context = rec.num_input - sel.num_selected
             with timer("network"):
                 out_rows, out = self._infer(in_rows, coords, feats)
             if refresh:
@@ -416,6 +421,8 @@ class OnlinePipeline:
         else:
             sel = changed_only(changed, n)
             rows = sel.rows
+        if cfg.context_radius and cfg.method in ("ins", "ins_np"):
+            rows = scene.neighbourhood(rows, cfg.context_radius)
         return rows, scene.coords(rows), scene.features(rows), sel
 
     def _rows_of(self, out: SegmentationOutput) -> tuple[Tensor, SegmentationOutput]:

@@ -157,6 +157,18 @@ class VoxelScene:
             return torch.full_like(keys, -1, dtype=torch.int64)
         return torch.where(found, self._rows[pos], torch.full_like(pos, -1))
 
+    def neighbourhood(self, rows: Tensor, radius: int) -> Tensor:
+        """Sorted unique rows int64 ``[M']`` of the voxels within Chebyshev distance ``radius``
+        (voxels) of ``rows [M]``, ``rows`` included; only voxels of the scene."""
+        if radius < 0:
+            raise ValueError(f"radius must be >= 0, got {radius}")
+        if radius == 0 or rows.numel() == 0:
+            return torch.unique(rows)
+        r = torch.arange(-radius, radius + 1, dtype=torch.int32)
+        offsets = torch.cat([torch.zeros(r.numel() ** 3, 1, dtype=torch.int32), torch.cartesian_prod(r, r, r)], 1)
+        found = self.rows_of(pack_keys(self.coords(rows)[:, None, :] + offsets[None]).view(-1))
+        return torch.unique(torch.cat([rows, found[found >= 0]]))
+
     def rows_of_coords(self, coords: Tensor) -> Tensor:
         """Row of each sparse coordinate ``[M, 4]`` (batch column ignored), -1 where unknown."""
         c = coords.clone()

@@ -123,7 +123,8 @@ def test_incremental_methods_end_to_end(seq, method, uncertainty):
     assert recs[0].num_input == recs[0].num_voxels  # first frame: full forward
     assert [r.refreshed for r in recs] == [False, False, True, False, False, True, False, False]
     for r in recs[1:]:
-        assert r.num_input == r.num_changed - r.num_dropped + r.num_added
+        assert r.num_input == r.num_changed - r.num_dropped + r.num_added + r.num_context
+        assert r.num_context >= 0 and (method != "exact" or r.num_context == 0)
         if not uncertainty:
             assert r.num_dropped == r.num_added == 0
     if method != "exact":
@@ -160,15 +161,43 @@ def test_ins_error_is_reset_by_refresh_outputs(seq):
 
 def test_uncertainty_selection_feeds_fewer_points_when_confident(seq):
     # theta = 1: every predicted voxel counts as confident, only new voxels are input
-    pipe = _pipeline("ins", uncertainty=True, theta=1.0, refresh_every=0)
+    pipe = _pipeline("ins", uncertainty=True, theta=1.0, refresh_every=0, context_radius=0)
     recs = _run(pipe, seq)
     for r in recs[1:]:
         assert r.num_input == r.num_new and r.num_added == 0
     # theta = 0: every stored voxel is uncertain; all voxels around the frustum join
-    pipe = _pipeline("ins", uncertainty=True, theta=0.0, refresh_every=0)
+    pipe = _pipeline("ins", uncertainty=True, theta=0.0, refresh_every=0, context_radius=0)
     recs0 = _run(pipe, seq)
     assert sum(r.num_added for r in recs0) > 0
     assert sum(r.num_input for r in recs0[1:]) > sum(r.num_input for r in recs[1:])
+
+
+def test_context_ring_joins_the_selected_voxels_neighbours(seq):
+    # theta = 1: the selection is the new voxels; radius 1 adds every scene voxel next to them
+    pipes = {r: _pipeline("ins", uncertainty=True, theta=1.0, refresh_every=0, context_radius=r) for r in (0, 1)}
+    for pipe in pipes.values():
+        pipe.labeler = seq.labeler
+    inputs = {0: [], 1: []}
+    for radius, pipe in pipes.items():
+        orig = pipe.network.step
+
+        def step(coords, feats, _orig=orig, _r=radius):
+            inputs[_r].append(coords.clone())
+            return _orig(coords, feats)
+
+        pipe.network.step = step
+    for i in range(4):
+        fr = seq.frames.frame(i)
+        recs = {r: p.process(fr.depth, fr.color, seq.frames.intrinsic, seq.frames.pose(i), i) for r, p in pipes.items()}
+        if i == 0:
+            continue
+        assert recs[0].num_context == 0 and recs[0].num_input == recs[0].num_new
+        assert recs[1].num_input == recs[1].num_new + recs[1].num_context
+        scene = pipes[1].scene
+        sel = scene.rows_of_coords(inputs[0][-1])
+        assert torch.equal(scene.rows_of_coords(inputs[1][-1]), scene.neighbourhood(sel, 1))
+        assert recs[1].num_updated == recs[1].num_input  # ins: every input voxel gets an output
+    assert sum(r.num_context for r in recs.values()) > 0
 
 
 def test_bad_frames_raise_without_touching_state(seq):
@@ -230,3 +259,20 @@ def test_voxel_scene_rows_are_stable_and_features_follow_changes():
     assert s.gt_semantic.tolist() == [1, 0, 2, 3] and s.gt_instance.tolist() == [0, 0, 5, 7]
     assert s.rows_of_coords(torch.tensor([[0, 5, 5, 5], [3, 0, 2, 0], [0, 9, 9, 9]], dtype=torch.int32)).tolist() == [3, 2, -1]
     assert np.allclose(s.centres[3], [0.25, 0.25, 0.25])
+
+
+def test_voxel_scene_neighbourhood_is_the_chebyshev_ball_within_the_scene():
+    from insconv.online.voxels import VoxelScene
+
+    s = VoxelScene(0.05)
+    g = np.array([[x, 0, 0] for x in range(8)] + [[3, 2, 0], [3, 3, 3], [6, 1, 1]], np.int32)
+    n = len(g)
+    s.apply(g, np.zeros((n, 3), np.uint8), np.zeros(n, np.float32), np.zeros(n, np.int64), np.zeros(n, np.int64))
+    one = torch.tensor([3])
+    assert s.neighbourhood(one, 0).tolist() == [3]
+    assert s.neighbourhood(one, 1).tolist() == [2, 3, 4]
+    assert s.neighbourhood(one, 2).tolist() == [1, 2, 3, 4, 5, 8]  # (3, 2, 0) is 2 away; (3, 3, 3) is 3
+    assert s.neighbourhood(torch.tensor([3, 6]), 1).tolist() == [2, 3, 4, 5, 6, 7, 10]
+    assert s.neighbourhood(torch.zeros(0, dtype=torch.int64), 2).numel() == 0
+    with pytest.raises(ValueError, match="radius"):
+        s.neighbourhood(one, -1)
