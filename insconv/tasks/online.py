@@ -204,7 +204,8 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         f"({', '.join(s.name for s in seqs)}), frame step {ab.frame_step}, max frames {ab.max_frames}",
         f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "
         f"Table 6 model: {nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
-        f"pipeline: theta {cfg.online.pipeline.theta}, refresh every {cfg.online.pipeline.refresh_every} frames, "
+        f"pipeline: theta {cfg.online.pipeline.theta}, context radius {cfg.online.pipeline.context_radius}, "
+        f"refresh every {cfg.online.pipeline.refresh_every} frames, "
         f"alpha {cfg.online.instance_fusion.alpha}",
     ]
     if ab.get("note"):
