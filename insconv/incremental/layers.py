@@ -465,7 +465,6 @@ class IncSubMConv(StoredOp):
 
     def __init__(self, module: nn.Module, src: IncOp, name: str, stage: str = "pre") -> None:
         super().__init__(name, src.level, module.out_channels, (src,))
-        self.weight = module.weight
         self.conv_weight = ConvWeight(module.weight)
         self.bias = module.bias
         self.kernel_size = module.kernel_size
@@ -477,7 +476,7 @@ class IncSubMConv(StoredOp):
 
     @property
     def in_channels(self) -> int:
-        return self.weight.shape[1]
+        return self.conv_weight.weight.shape[1]
 
     @property
     def neighbour(self):
@@ -528,7 +527,6 @@ class IncDownConv(StoredOp):
 
     def __init__(self, module: nn.Module, src: IncOp, name: str) -> None:
         super().__init__(name, src.level + 1, module.out_channels, (src,))
-        self.weight = module.weight
         self.conv_weight = ConvWeight(module.weight)
         self.bias = module.bias
 
@@ -551,7 +549,6 @@ class IncUpConv(StoredOp):
 
     def __init__(self, module: nn.Module, src: IncOp, name: str) -> None:
         super().__init__(name, src.level - 1, module.out_channels, (src,))
-        self.weight = module.weight
         self.conv_weight = ConvWeight(module.weight)
         self.bias = module.bias
         src.require_prev()
