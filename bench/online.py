@@ -48,6 +48,35 @@ from insconv.online.sources import (
 )
 
 
+def bench_sequence(args) -> tuple:
+    """The bench room ``(room, rendered InMemorySequence, MeshLabeler)`` from ``args``
+    (room_seed, room_type, frames, width, height)."""
+    room = generate_room(args.room_seed, args.room_type)
+    traj = generate_trajectory(room, args.frames, args.room_seed, args.width, args.height)
+    renderer = RoomRenderer(room, traj.intrinsic, traj.width, traj.height)
+    frames = [renderer.render(p, index=i) for i, p in enumerate(traj.poses)]
+    seq = InMemorySequence(traj.intrinsic, traj.poses, frames, traj.width, traj.height, name=room.name)
+    labeler = MeshLabeler(room.vertices, room.faces, room.face_semantic, room.face_instance, tolerance=0.1)
+    return room, seq, labeler
+
+
+def add_bench_arguments(ap: argparse.ArgumentParser) -> None:
+    """Room, trajectory, network and selection options shared by the online benchmarks."""
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--refresh-every", type=int, default=100)
+    ap.add_argument("--theta", type=float, default=0.4, help="uncertainty threshold of the selection")
+    ap.add_argument("--context-radius", type=int, default=PipelineConfig.context_radius,
+                    help="voxels within k voxels of the input join it (0: the paper's selection)")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--room-seed", type=int, default=0)
+    ap.add_argument("--room-type", default="living_room")
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--artifact", default=None, help="exported model (insconv.incremental.load)")
+    ap.add_argument("--contact-radius", type=lambda v: None if v == "none" else int(v), default=None,
+                    help="instance fusion contact gate in voxels ('none': the paper's rule)")
+
+
 def build(args, voxel: float, label: str) -> OnlinePipeline:
     method, unc = parse_method(label)
     if args.artifact:
@@ -137,34 +166,17 @@ def run(args, voxel: float, seq: InMemorySequence, labeler) -> list[dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.05, 0.02])
-    ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--full-every", type=int, default=10, help="time the full baseline every k frames")
-    ap.add_argument("--refresh-every", type=int, default=100)
-    ap.add_argument("--theta", type=float, default=0.4, help="uncertainty threshold of the selection")
-    ap.add_argument("--context-radius", type=int, default=PipelineConfig.context_radius,
-                    help="voxels within k voxels of the input join it (0: the paper's selection)")
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--room-seed", type=int, default=0)
-    ap.add_argument("--room-type", default="living_room")
-    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--artifact", default=None, help="exported model (insconv.incremental.load)")
+    add_bench_arguments(ap)
     ap.add_argument("--min-region-size", type=int, default=10)
     ap.add_argument("--methods", nargs="+", default=["ins_np+unc"], help="incremental methods to time")
-    ap.add_argument("--contact-radius", type=lambda v: None if v == "none" else int(v), default=None,
-                    help="instance fusion contact gate in voxels ('none': the paper's rule)")
     ap.add_argument("--quick", action="store_true", help="30 frames at 5 cm")
     args = ap.parse_args()
     if args.quick:
         args.voxels, args.frames, args.full_every = [0.05], 30, 10
     torch.set_num_threads(args.threads)
 
-    room = generate_room(args.room_seed, args.room_type)
-    traj = generate_trajectory(room, args.frames, args.room_seed, args.width, args.height)
-    renderer = RoomRenderer(room, traj.intrinsic, traj.width, traj.height)
-    frames = [renderer.render(p, index=i) for i, p in enumerate(traj.poses)]
-    seq = InMemorySequence(traj.intrinsic, traj.poses, frames, traj.width, traj.height, name=room.name)
-    labeler = MeshLabeler(room.vertices, room.faces, room.face_semantic, room.face_instance, tolerance=0.1)
+    room, seq, labeler = bench_sequence(args)
 
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "

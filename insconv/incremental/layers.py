@@ -293,15 +293,17 @@ def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, T
     return torch.cat(ins)[order], torch.cat(outs)[order], ks, [counts[kk] for kk in ks]
 
 
-def _pair_conv(z: Tensor, w: Tensor, pairs: tuple, n_out: int, identity: int | None) -> Tensor:
-    """One gather of the pairs, one GEMM per non-empty offset, one scatter-add; the
-    ``identity`` offset (``o -> o``) is one GEMM on ``z[:n_out]`` straight into the output."""
+def _pair_conv(z: Tensor, w: tuple[Tensor, ...], pairs: tuple, n_out: int, identity: int | None) -> Tensor:
+    """One gather of the pairs, one GEMM per non-empty offset (``w``: the per-offset weights
+    ``[C_in, C_out]``), one scatter-add; the ``identity`` offset (``o -> o``) is one GEMM on
+    ``z[:n_out]`` straight into the output."""
     in_idx, out_idx, ks, sizes = pairs
+    cout = w[0].shape[1]
     g = z.index_select(0, in_idx)
-    y = g.new_empty((g.shape[0], w.shape[2]))
+    y = g.new_empty((g.shape[0], cout))
     for gk, yk, k in zip(g.split(sizes), y.split(sizes), ks):
         torch.mm(gk, w[k], out=yk)
-    out = z.new_zeros((n_out, w.shape[2])) if identity is None else z[:n_out] @ w[identity]
+    out = z.new_zeros((n_out, cout)) if identity is None else z[:n_out] @ w[identity]
     return out.index_add_(0, out_idx, y)
 
 
@@ -321,23 +323,33 @@ PAIR_CONV_MAX_PAIRS = 1 << 17
 
 
 class ConvWeight:
-    """A conv weight ``[K, C_in, C_out]`` (shared with the model) and, on demand, its
-    ``[C_out, K * C_in]`` layout for :data:`FEW_ROWS` matmuls (a copy per dtype, rebuilt
-    when the weight changes: in place, or moved)."""
+    """A conv weight ``[K, C_in, C_out]`` (shared with the model) and, on demand per dtype,
+    its per-offset views ``K x [C_in, C_out]`` and its ``[C_out, K * C_in]`` layout for
+    :data:`FEW_ROWS` matmuls (a copy), rebuilt when the weight changes (in place, or moved)."""
 
     def __init__(self, weight: Tensor) -> None:
         self.weight = weight
-        self._transposed: dict[torch.dtype, tuple[tuple, Tensor]] = {}
+        self._layouts: dict[tuple[str, torch.dtype], tuple[tuple, object]] = {}
+
+    def _layout(self, kind: str, dtype: torch.dtype, build: Callable[[Tensor], object]):
+        key = (self.weight._version, self.weight.data_ptr(), self.weight.device)
+        hit = self._layouts.get((kind, dtype))
+        if hit is None or hit[0] != key:
+            hit = (key, build(self.weight.detach().to(dtype)))
+            self._layouts[(kind, dtype)] = hit
+        return hit[1]
+
+    def offsets(self, dtype: torch.dtype) -> tuple[Tensor, ...]:
+        """Per-offset weights ``K x [C_in, C_out]`` (views of the weight in ``dtype``)."""
+        return self._layout("offsets", dtype, lambda w: tuple(w.unbind(0)))
 
     def transposed(self, dtype: torch.dtype) -> Tensor:
-        key = (self.weight._version, self.weight.data_ptr(), self.weight.device)
-        hit = self._transposed.get(dtype)
-        if hit is None or hit[0] != key:
-            k, cin, cout = self.weight.shape
-            wt = self.weight.detach().to(dtype).permute(2, 0, 1).reshape(cout, k * cin).contiguous()
-            hit = (key, wt)
-            self._transposed[dtype] = hit
-        return hit[1]
+        """The weight as ``[C_out, K * C_in]`` (contiguous copy)."""
+        def build(w: Tensor) -> Tensor:
+            k, cin, cout = w.shape
+            return w.permute(2, 0, 1).reshape(cout, k * cin).contiguous()
+
+        return self._layout("transposed", dtype, build)
 
 
 def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], identity: int | None = None,
@@ -376,7 +388,7 @@ def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], ide
         return g.view(n_out, k * cin) @ w.reshape(k * cin, -1)
     if n_pairs <= PAIR_CONV_MAX_PAIRS:
         pairs = _cached(cache, ("pairs", *tkey, identity), lambda: _offset_pairs(tables, identity))
-        return _pair_conv(z, w, pairs, n_out, identity)
+        return _pair_conv(z, cw.offsets(z.dtype), pairs, n_out, identity)
     out = None
     for i, t in enumerate(tables):
         ident = identity if i == 0 and n_in == n_out else None
@@ -704,11 +716,14 @@ class IncPointwise(IncOp):
         return y if self.keeps_zero else ctx.zero_new(self.level, rows, y)
 
     def value_prev(self, ctx: StepContext, rows: Tensor) -> Tensor:
-        return self._g_prev(ctx, rows, self.srcs[0].value_prev(ctx, rows))
+        """Memoised per step and row set: the conv reading this output asks for the rows
+        this layer has just updated (previous values do not change within a step)."""
+        return ctx.memo(("prev", id(self)), [rows],
+                        lambda: self._g_prev(ctx, rows, self.srcs[0].value_prev(ctx, rows)))
 
     def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
         x_prev = self.srcs[0].value_prev(ctx, msg.rows)
-        y_prev = self._g_prev(ctx, msg.rows, x_prev)
+        y_prev = ctx.memo(("prev", id(self)), [msg.rows], lambda: self._g_prev(ctx, msg.rows, x_prev))
         return ctx.note(Msg(self.level, msg.rows, self.fn(x_prev + msg.delta) - y_prev))
 
     def after_bn(self, ctx: StepContext, msg: Msg) -> Msg:
@@ -720,7 +735,8 @@ class IncPointwise(IncOp):
             raise TypeError(f"{self.name}: after_bn needs a BatchNorm source, got {type(bn).__name__}")
         scale, shift = bn._affine(ctx, msg.delta.dtype)
         c = bn.srcs[0].value_prev(ctx, msg.rows)
-        y_prev = ctx.zero_new(self.level, msg.rows, self.fn(torch.addcmul(shift, c, scale)))
+        y_prev = ctx.memo(("prev", id(self)), [msg.rows],
+                          lambda: ctx.zero_new(self.level, msg.rows, self.fn(torch.addcmul(shift, c, scale))))
         return ctx.note(Msg(self.level, msg.rows, self.fn(torch.addcmul(shift, c + msg.delta, scale)) - y_prev))
 
 

@@ -187,16 +187,19 @@ def test_table_conv_paths_equal_reference(path, identity, n_out, monkeypatch):
         assert torch.allclose(table_conv(z, cw, tables, identity, cache), ref, atol=TOL)
 
 
-def test_conv_weight_transposed_follows_in_place_changes():
+def test_conv_weight_layouts_follow_in_place_changes():
     w = torch.randn(27, 4, 6, dtype=DT)
     cw = ConvWeight(w)
     want = w.permute(2, 0, 1).reshape(6, 27 * 4).clone()
     assert torch.equal(cw.transposed(DT), want)
     assert cw.transposed(DT) is cw.transposed(DT)  # kept
+    assert len(cw.offsets(DT)) == 27 and torch.equal(cw.offsets(DT)[5], w[5])
     with torch.no_grad():
         w.mul_(2)
     assert torch.equal(cw.transposed(DT), 2 * want)  # rebuilt after the in-place change
+    assert torch.equal(cw.offsets(DT)[5], 2 * want.view(6, 27, 4)[:, 5].t())
     assert cw.transposed(torch.float32).dtype == torch.float32
+    assert cw.offsets(torch.float32)[0].dtype == torch.float32
 
 
 @pytest.mark.parametrize("bias", [False, True])

@@ -1,0 +1,200 @@
+"""Where the time of an incremental step goes, level by level (bench/online.py's room).
+
+Runs the online pipeline over the bench room (same room, trajectory, selection and context
+ring as ``bench/online.py``), records every network call, then replays the calls on a fresh
+copy of the network: once plainly (the step time), once with a timer around every INS layer.
+Per UNet level: scene sites, SSC layers and the bytes of their weights, the mean residual
+rows an SSC reads, milliseconds per step in the SSC matmuls (``table_conv``), in the rest of
+the SSCs (geometry, neighbour estimate, stored-value reads), in the strided / transposed convs
+(their matmuls included) and in the pointwise layers; and the bandwidth at which the SSC matmuls would read every SSC
+weight of the level once per step. Next to it the machine's read bandwidth (one matrix-vector
+product over 64 MB, the fastest way to stream a weight): where the two are close, a level is
+bound by reading its weights, not by Python or by the residual set's size.
+
+    .venv/bin/python bench/online_levels.py --artifact artifacts/m32 --voxels 0.05
+    .venv/bin/python bench/online_levels.py --artifact artifacts/m32 --voxels 0.02 --context-radius 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+from online import add_bench_arguments, bench_sequence, build
+
+import insconv.incremental.layers as layers
+
+OP_GROUPS = {
+    layers.IncSubMConv: "ssc",
+    layers.IncDownConv: "down/up",
+    layers.IncUpConv: "down/up",
+    layers.IncPointwise: "pointwise",
+    layers.IncBatchNorm: "pointwise",
+    layers.IncAdd: "other",
+    layers.IncConcat: "other",
+    layers.IncLinear: "other",
+}
+
+
+class LayerTimers:
+    """Wall time per (group, level) of the INS layers and of the ``table_conv`` calls inside
+    them (``matmul:<group>``), and the residual rows every SSC call reads; installed on the
+    layer classes while active."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[tuple[str, int], float] = collections.defaultdict(float)
+        self.ssc_rows: dict[int, list[int]] = collections.defaultdict(list)
+        self._stack: list[tuple[str, int]] = []
+        self._saved: list[tuple[object, str, object]] = []
+
+    def _wrap(self, owner, attr: str, group: str) -> None:
+        orig = getattr(owner, attr)
+
+        def timed(op, ctx, *args, **kwargs):
+            self._stack.append((group, op.level))
+            t0 = time.perf_counter()
+            try:
+                return orig(op, ctx, *args, **kwargs)
+            finally:
+                self.seconds[(group, op.level)] += time.perf_counter() - t0
+                self._stack.pop()
+                if group == "ssc":
+                    self.ssc_rows[op.level].append(int(args[0].rows.numel()))
+
+        self._saved.append((owner, attr, orig))
+        setattr(owner, attr, timed)
+
+    def __enter__(self) -> LayerTimers:
+        for cls, group in OP_GROUPS.items():
+            self._wrap(cls, "__call__", group)
+        self._wrap(layers.IncPointwise, "after_bn", "pointwise")
+        orig_conv = layers.table_conv
+
+        def timed_conv(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return orig_conv(*args, **kwargs)
+            finally:
+                group, level = self._stack[-1] if self._stack else ("none", -1)
+                self.seconds[(f"matmul:{group}", level)] += time.perf_counter() - t0
+
+        self._saved.append((layers, "table_conv", orig_conv))
+        layers.table_conv = timed_conv
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for owner, attr, orig in reversed(self._saved):
+            setattr(owner, attr, orig)
+        self._saved.clear()
+
+
+def record_calls(pipe, seq) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+    """Run ``pipe`` over ``seq``; every ``reset`` / ``step`` of its incremental network as
+    ``(name, coords [N, 4], feats [N, C])``."""
+    net, calls = pipe.network.net, []
+    originals = {name: getattr(net, name) for name in ("reset", "step")}
+
+    def recorder(name):
+        def call(coords, feats, *args, **kwargs):
+            calls.append((name, coords.clone(), feats.clone()))
+            return originals[name](coords, feats, *args, **kwargs)
+        return call
+
+    for name in originals:
+        setattr(net, name, recorder(name))
+    try:
+        for i in range(len(seq)):
+            fr = seq.frame(i)
+            pipe.process(fr.depth, fr.color, seq.intrinsic, seq.pose(i), i)
+    finally:
+        for name, fn in originals.items():
+            setattr(net, name, fn)
+    return calls
+
+
+def replay(net, calls) -> list[float]:
+    """Seconds of every ``step`` call of ``calls`` replayed on ``net`` (resets untimed)."""
+    times = []
+    for name, coords, feats in calls:
+        t0 = time.perf_counter()
+        getattr(net, name)(coords, feats)
+        if name == "step":
+            times.append(time.perf_counter() - t0)
+    return times
+
+
+def read_bandwidth(mbytes: int = 64, repeats: int = 5) -> float:
+    """GB/s of one float32 matrix-vector product over ``mbytes`` of matrix (best of repeats)."""
+    a = torch.randn(mbytes * (1 << 20) // 4 // 4096, 4096)
+    x = torch.randn(4096)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mv(a, x)
+        best = min(best, time.perf_counter() - t0)
+    return a.numel() * 4 / best / 1e9
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--voxels", type=float, default=0.05)
+    ap.add_argument("--method", default="ins_np+unc", help="incremental method of the pipeline")
+    add_bench_arguments(ap)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    room, seq, _ = bench_sequence(args)
+    calls = record_calls(build(args, args.voxels, args.method), seq)
+    net = build(args, args.voxels, args.method).network.net
+    replay(net, calls)  # warm-up (first-call allocations)
+    plain = replay(net, calls)
+    timers = LayerTimers()
+    with timers:
+        timed = replay(net, calls)
+    steps = len(timed)
+    bw = read_bandwidth()
+
+    sites = net.pyr.sizes()
+    weights = collections.defaultdict(int)
+    count = collections.defaultdict(int)
+    for op in net.ssc_layers.values():
+        weights[op.level] += op.conv_weight.weight.numel() * op.conv_weight.weight.element_size()
+        count[op.level] += 1
+    ms = {key: 1e3 * v / steps for key, v in timers.seconds.items()}
+
+    print(f"# bench/online_levels.py: room {room.name}, {args.frames} frames {args.width}x{args.height}, "
+          f"{100 * args.voxels:.0f} cm, {args.method}, "
+          f"{'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, theta {args.theta}, "
+          f"context radius {args.context_radius}, refresh every {args.refresh_every}")
+    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
+          f"load average {os.getloadavg()[0]:.1f}; read bandwidth (matrix-vector, 64 MB) {bw:.1f} GB/s\n")
+    print(f"{steps} steps: {1e3 * np.mean(plain):.1f} ms per step (median {1e3 * np.median(plain):.1f}), "
+          f"{1e3 * np.mean(timed):.1f} ms with the layer timers\n")
+    print("| level | scene sites | SSC layers | SSC weights MB | SSC rows | SSC matmul ms | SSC rest ms "
+          "| down/up ms | pointwise ms | other ms | weight read GB/s |")
+    print("|" + " --- |" * 11)
+    total = collections.defaultdict(float)
+    for lvl in range(net.num_levels):
+        matmul = ms.get(("matmul:ssc", lvl), 0.0)
+        row = {
+            "matmul": matmul, "rest": ms.get(("ssc", lvl), 0.0) - matmul,
+            "down/up": ms.get(("down/up", lvl), 0.0), "pointwise": ms.get(("pointwise", lvl), 0.0),
+            "other": ms.get(("other", lvl), 0.0),
+        }  # fmt: skip
+        for key, v in row.items():
+            total[key] += v
+        rows = np.mean(timers.ssc_rows[lvl]) if timers.ssc_rows[lvl] else 0.0
+        gbs = weights[lvl] / (matmul / 1e3) / 1e9 if matmul > 0 else float("nan")
+        print(f"| {lvl} | {sites[lvl]} | {count[lvl]} | {weights[lvl] / 1e6:.1f} | {rows:.0f} | {row['matmul']:.2f} | "
+              f"{row['rest']:.2f} | {row['down/up']:.2f} | {row['pointwise']:.2f} | {row['other']:.2f} | {gbs:.1f} |")
+    print(f"| all | {sites[0]} | {sum(count.values())} | {sum(weights.values()) / 1e6:.1f} | | {total['matmul']:.2f} | "
+          f"{total['rest']:.2f} | {total['down/up']:.2f} | {total['pointwise']:.2f} | {total['other']:.2f} | |")
+
+
+if __name__ == "__main__":
+    main()
