@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-step, idempotent setup on a fresh Debian machine (as root):
-# system packages, a venv in .venv, torch 2.13.0 (CPU build), insconv[dev] editable.
+# system packages, a venv in .venv, torch 2.13.0 (CPU build), insconv[dev] editable with the
+# dependency versions of constraints.txt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -16,12 +17,12 @@ fi
 
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-stamp=.venv/.insconv-setup-$(sha1sum pyproject.toml | cut -c1-12)
+stamp=.venv/.insconv-setup-$(cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)
 if [ ! -f "$stamp" ]; then
     echo "[setup] pip install torch==2.13.0 and insconv[dev]"
     .venv/bin/python -m pip install -q --upgrade pip
     .venv/bin/python -m pip install -q torch==2.13.0
-    .venv/bin/python -m pip install -q -e '.[dev]'
+    .venv/bin/python -m pip install -q -c constraints.txt -e '.[dev]'
     rm -f .venv/.insconv-setup-*
     touch "$stamp"
 fi
