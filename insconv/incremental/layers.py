@@ -715,15 +715,18 @@ class IncPointwise(IncOp):
         y = self.fn(x_prev)
         return y if self.keeps_zero else ctx.zero_new(self.level, rows, y)
 
+    def _memo_prev(self, ctx: StepContext, rows: Tensor, build: Callable[[], Tensor]) -> Tensor:
+        """Previous output at ``rows``, memoised per step and row set: the conv reading this
+        output asks for the rows this layer has just updated (previous values do not change
+        within a step). Not in a pass from an empty state (all zeros, and full-size)."""
+        return build() if ctx.from_empty else ctx.memo(("prev", id(self)), [rows], build)
+
     def value_prev(self, ctx: StepContext, rows: Tensor) -> Tensor:
-        """Memoised per step and row set: the conv reading this output asks for the rows
-        this layer has just updated (previous values do not change within a step)."""
-        return ctx.memo(("prev", id(self)), [rows],
-                        lambda: self._g_prev(ctx, rows, self.srcs[0].value_prev(ctx, rows)))
+        return self._memo_prev(ctx, rows, lambda: self._g_prev(ctx, rows, self.srcs[0].value_prev(ctx, rows)))
 
     def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
         x_prev = self.srcs[0].value_prev(ctx, msg.rows)
-        y_prev = ctx.memo(("prev", id(self)), [msg.rows], lambda: self._g_prev(ctx, msg.rows, x_prev))
+        y_prev = self._memo_prev(ctx, msg.rows, lambda: self._g_prev(ctx, msg.rows, x_prev))
         return ctx.note(Msg(self.level, msg.rows, self.fn(x_prev + msg.delta) - y_prev))
 
     def after_bn(self, ctx: StepContext, msg: Msg) -> Msg:
@@ -735,8 +738,8 @@ class IncPointwise(IncOp):
             raise TypeError(f"{self.name}: after_bn needs a BatchNorm source, got {type(bn).__name__}")
         scale, shift = bn._affine(ctx, msg.delta.dtype)
         c = bn.srcs[0].value_prev(ctx, msg.rows)
-        y_prev = ctx.memo(("prev", id(self)), [msg.rows],
-                          lambda: ctx.zero_new(self.level, msg.rows, self.fn(torch.addcmul(shift, c, scale))))
+        y_prev = self._memo_prev(ctx, msg.rows,
+                                 lambda: ctx.zero_new(self.level, msg.rows, self.fn(torch.addcmul(shift, c, scale))))
         return ctx.note(Msg(self.level, msg.rows, self.fn(torch.addcmul(shift, c + msg.delta, scale)) - y_prev))
 
 
