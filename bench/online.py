@@ -77,15 +77,18 @@ def add_bench_arguments(ap: argparse.ArgumentParser) -> None:
                     help="instance fusion contact gate in voxels ('none': the paper's rule)")
 
 
+def bench_networks(args, method: str) -> tuple:
+    """``(incremental network in method, plain network)``: ``args.artifact``, else a random m32."""
+    if args.artifact:
+        return load_artifact(args.artifact, method)
+    torch.manual_seed(0)
+    model = InsConvNet(in_channels=3, m=32, levels=7, reps=2)
+    return incremental_from_model(model, method), PlainNetwork(model)
+
+
 def build(args, voxel: float, label: str) -> OnlinePipeline:
     method, unc = parse_method(label)
-    if args.artifact:
-        net, plain = load_artifact(args.artifact, method)
-    else:
-        torch.manual_seed(0)
-        model = InsConvNet(in_channels=3, m=32, levels=7, reps=2)
-        plain = PlainNetwork(model)
-        net = incremental_from_model(model, method)
+    net, plain = bench_networks(args, method)
     cfg = PipelineConfig(method=method, uncertainty=unc, theta=args.theta, refresh_every=args.refresh_every,
                          context_radius=args.context_radius, drift_around_refresh=False)
     min_size = max(3, int(round(50 * (0.05 / voxel) ** 2)))

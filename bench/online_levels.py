@@ -25,9 +25,10 @@ import time
 
 import numpy as np
 import torch
-from online import add_bench_arguments, bench_sequence, build
+from online import add_bench_arguments, bench_networks, bench_sequence, build
 
 import insconv.incremental.layers as layers
+from insconv.online.runner import parse_method
 
 OP_GROUPS = {
     layers.IncSubMConv: "ssc",
@@ -150,7 +151,7 @@ def main() -> None:
 
     room, seq, _ = bench_sequence(args)
     calls = record_calls(build(args, args.voxels, args.method), seq)
-    net = build(args, args.voxels, args.method).network.net
+    net = bench_networks(args, parse_method(args.method)[0])[0]
     replay(net, calls)  # warm-up (first-call allocations)
     plain = replay(net, calls)
     timers = LayerTimers()

@@ -73,8 +73,8 @@ class PipelineConfig:
     the selected input join it with their current features, i.e. zero residual (0 = the
     paper's selection; see docs/ONLINE.md). refresh_every: full refresh period in frames
     (0 = never). use_refresh_outputs: whether a refresh's full outputs replace the frame's
-    outputs. block_size: edge of the ``blocks``
-    method's blocks in voxels. force_majority: instance-majority semantic labels.
+    outputs. block_size: edge of the ``blocks`` method's blocks in voxels. force_majority:
+    instance-majority semantic labels.
     drift_every: measure the error against a full forward every k processed frames
     (0 = only around refreshes). drift_around_refresh: measure just before and just after
     each refresh. keep_features: keep each voxel's latest last-layer features / logits
