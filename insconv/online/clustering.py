@@ -25,6 +25,9 @@ from insconv.online._keys import as_tensor
 from insconv.sparse.coords import CoordIndex, check_coords, pack_keys
 
 IGNORE_LABEL = -100
+EDGE_QUERY_ROWS = 1 << 14
+"""Neighbour queries per lookup when building the graph: a frame's few hundred updated voxels
+query all half-offsets at once (one lookup instead of 13), a whole scene one offset at a time."""
 STUFF_CLASSES = (0, 1)  # ScanNet-20 wall, floor
 
 
@@ -179,13 +182,14 @@ def cluster_instances(
     sc, sl, se = c[rows], labels[rows], e[rows]
     index = CoordIndex(sc)
     thr2 = float(embed_threshold) ** 2
-    src, dst = [], []
     local = torch.arange(m, device=device)
-    for off in _half_offsets(connectivity):
-        shift = torch.tensor((0, *off), dtype=torch.int32, device=device)
-        nb = index.lookup(sc + shift)
+    shifts = torch.tensor([(0, *o) for o in _half_offsets(connectivity)], dtype=torch.int32, device=device)
+    src, dst = [], []
+    for group in shifts.split(max(1, EDGE_QUERY_ROWS // m)):  # few voxels: all offsets in one lookup
+        nb = index.lookup((sc[:, None, :] + group[None]).view(-1, 4))  # [m * G], voxel-major
+        a = local.repeat_interleave(group.shape[0])
         ok = nb >= 0
-        a, b = local[ok], nb[ok]
+        a, b = a[ok], nb[ok]
         ok = sl[a] == sl[b]
         a, b = a[ok], b[ok]
         ok = ((se[a] - se[b]) ** 2).sum(dim=1) < thr2
