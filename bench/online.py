@@ -38,7 +38,7 @@ from insconv.data.trajectory import generate_trajectory
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.instance_fusion import InstanceFusion
-from insconv.online.pipeline import OnlinePipeline, PipelineConfig, ScenePrediction
+from insconv.online.pipeline import STAGES, OnlinePipeline, PipelineConfig, ScenePrediction
 from insconv.online.runner import evaluate_prediction, parse_method
 from insconv.online.sources import (
     IncrementalNetwork,
@@ -67,6 +67,9 @@ def add_bench_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--theta", type=float, default=0.4, help="uncertainty threshold of the selection")
     ap.add_argument("--context-radius", type=int, default=PipelineConfig.context_radius,
                     help="voxels within k voxels of the input join it (0: the paper's selection)")
+    ap.add_argument("--coarse-from", type=int, default=None,
+                    help="UNet levels >= this run only every --coarse-every steps (default: every step)")
+    ap.add_argument("--coarse-every", type=int, default=1)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--room-seed", type=int, default=0)
@@ -90,7 +93,8 @@ def build(args, voxel: float, label: str) -> OnlinePipeline:
     method, unc = parse_method(label)
     net, plain = bench_networks(args, method)
     cfg = PipelineConfig(method=method, uncertainty=unc, theta=args.theta, refresh_every=args.refresh_every,
-                         context_radius=args.context_radius, drift_around_refresh=False)
+                         context_radius=args.context_radius, coarse_from=args.coarse_from,
+                         coarse_every=args.coarse_every, drift_around_refresh=False)
     min_size = max(3, int(round(50 * (0.05 / voxel) ** 2)))
     return OnlinePipeline(cfg, IncrementalNetwork(net, reference=plain),
                           ReconstructionConfig(voxel_size=voxel),
@@ -127,18 +131,13 @@ def run(args, voxel: float, seq: InMemorySequence, labeler) -> list[dict]:
         p.reference.forward(p.scene.coords(), p.scene.features())
         p.labeler = labeler
         p.reset()
-    stats = {label: {"net": [], "joint": [], "pts": []} for label in pipes}
+    records = {label: [] for label in pipes}
     full_net, full_joint = [], []
     ref = next(iter(pipes.values()))
     for i in range(len(seq)):
         fr, pose = seq.frame(i), seq.pose(i)
         for label, pipe in pipes.items():
-            rec = pipe.process(fr.depth, fr.color, seq.intrinsic, pose, i)
-            t = rec.timings
-            net = t.get("network", 0.0) + t.get("refresh", 0.0)
-            stats[label]["net"].append(net)
-            stats[label]["joint"].append(net + sum(t.get(s, 0.0) for s in ("selection", "clustering", "fusion", "semantic")))
-            stats[label]["pts"].append(rec.num_input)
+            records[label].append(pipe.process(fr.depth, fr.color, seq.intrinsic, pose, i))
         if (i + 1) % args.full_every == 0 or i == len(seq) - 1:
             t0 = time.perf_counter()
             out, order = ref.reference.forward(ref.scene.coords(), ref.scene.features())
@@ -152,12 +151,16 @@ def run(args, voxel: float, seq: InMemorySequence, labeler) -> list[dict]:
         full_metrics = evaluate_prediction(full_prediction(ref, out, order, clusters), args.min_region_size)
     rows = []
     for label, pipe in pipes.items():
-        st = stats[label]
+        recs = records[label]
+        pipe.finish(recs[-1])  # the coarse lag's last window counts on the last frame
+        stage = {s: 1e3 * float(np.mean([r.timings.get(s, 0.0) for r in recs])) for s in STAGES}
+        net = stage["network"] + stage["refresh"]
         r = {
             "label": label, "voxel": voxel, "frames": len(seq), "voxels": len(pipe.scene),
-            "points": float(np.mean(st["pts"])), "ins_net": 1e3 * float(np.mean(st["net"])),
-            "ins_joint": 1e3 * float(np.mean(st["joint"])), "full_net": 1e3 * float(np.mean(full_net)),
-            "full_joint": 1e3 * float(np.mean(full_joint)), "full_samples": len(full_net),
+            "points": float(np.mean([r.num_input for r in recs])), "ins_net": net,
+            "ins_joint": net + sum(stage[s] for s in ("selection", "clustering", "fusion", "semantic")),
+            "full_net": 1e3 * float(np.mean(full_net)), "full_joint": 1e3 * float(np.mean(full_joint)),
+            "full_samples": len(full_net), "stages": stage,
         }  # fmt: skip
         if args.artifact:
             r["ins_metrics"] = evaluate_prediction(pipe.predictions(), args.min_region_size)
@@ -181,10 +184,11 @@ def main() -> None:
 
     room, seq, labeler = bench_sequence(args)
 
+    lag = f"coarse levels >= {args.coarse_from} every {args.coarse_every} steps, " if args.coarse_from else ""
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
           f"theta {args.theta}, context radius {args.context_radius}, refresh every {args.refresh_every}, "
-          f"full timed every {args.full_every} frames, "
+          f"{lag}full timed every {args.full_every} frames, "
           f"fusion contact radius {args.contact_radius}")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")
@@ -197,6 +201,12 @@ def main() -> None:
               f"{r['ins_net']:.1f} | {r['full_net']:.1f} | {r['full_net'] / r['ins_net']:.1f}x | {r['ins_joint']:.1f} | "
               f"{r['full_joint']:.1f} | {r['full_joint'] / r['ins_joint']:.1f}x | {1e3 / r['ins_joint']:.1f} | "
               f"{1e3 / r['full_joint']:.2f} |")
+    print("\nPer-frame stage means (ms; the incremental rows' joint time is selection + network + refresh "
+          "+ clustering + fusion + semantic):\n")
+    print("| voxel | method | " + " | ".join(STAGES) + " |")
+    print("|" + " --- |" * (2 + len(STAGES)))
+    for r in rows:
+        print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | " + " | ".join(f"{r['stages'][s]:.1f}" for s in STAGES) + " |")
     print("\nTargets (ins_np+unc): network >= 10x, joint >= 15x faster than full (paper: 6.5x and 11x).")
     for r in rows:
         ok_n, ok_j = r["full_net"] / r["ins_net"] >= 10, r["full_joint"] / r["ins_joint"] >= 15

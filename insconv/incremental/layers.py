@@ -96,6 +96,16 @@ class StepContext:
         self.constants: dict[tuple, object] = {}
         self._ins_sets: dict[tuple[int, bool], Tensor] = {}
 
+    def behind(self, n_done: dict[int, int]) -> StepContext:
+        """A context for layers whose state lags the pyramid: rows ``>= n_done[l]`` of level
+        ``l`` count as new (they were added since those layers last ran). Shares the commits,
+        constants and statistics of this step; own memo (newness differs)."""
+        sub = StepContext.__new__(StepContext)
+        sub.__dict__.update(self.__dict__)
+        sub.n_prev = [n_done.get(lvl, n) for lvl, n in enumerate(self.n_prev)]
+        sub._memo, sub._ins_sets = {}, {}
+        return sub
+
     def _new_rows(self, level: int, rows: Tensor) -> tuple[Tensor, Tensor] | None:
         """Positions ``[R_new]`` in the sorted ``rows`` of the rows that are new in this step
         and their mask ``[R, 1]`` (None: no new row; memoised per step; not ``from_empty``)."""
@@ -542,12 +552,15 @@ class IncDownConv(StoredOp):
         self.conv_weight = ConvWeight(module.weight)
         self.bias = module.bias
 
-    def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
+    def __call__(self, ctx: StepContext, msg: Msg, commit: bool = True) -> Msg:  # type: ignore[override]
+        """``commit=False``: the residual is returned but not stored (a lagging inner level
+        accumulates it and commits the sum when it runs)."""
         parents, table, kmaps = ctx.memo(("down", msg.level), [msg.rows],
                                          lambda: _down_geometry(ctx, msg.level, msg.rows))
         out = table_conv(msg.delta, self.conv_weight, [table], cache=kmaps)
         out = _bias_on_new(ctx, out, self.level, parents, self.bias)
-        return self._emit(ctx, Msg(self.level, parents, out))
+        msg = Msg(self.level, parents, out)
+        return self._emit(ctx, msg) if commit else ctx.note(msg)
 
 
 class IncUpConv(StoredOp):
@@ -596,7 +609,7 @@ class IncUpConv(StoredOp):
         return self._emit(ctx, Msg(lvl, out_rows, out))
 
 
-def _align(msgs: tuple[Msg, ...]) -> tuple[Tensor, list[Tensor | None]]:
+def union_rows(msgs: tuple[Msg, ...]) -> tuple[Tensor, list[Tensor | None]]:
     """Union of the rows of messages of one level and each message's positions in it
     (None where a message already has exactly those rows)."""
     rows = msgs[0].rows
@@ -607,7 +620,7 @@ def _align(msgs: tuple[Msg, ...]) -> tuple[Tensor, list[Tensor | None]]:
     return u, [torch.searchsorted(u, m.rows) for m in msgs]
 
 
-def _spread(delta: Tensor, p: Tensor | None, n: int) -> Tensor:
+def spread(delta: Tensor, p: Tensor | None, n: int) -> Tensor:
     if p is None:
         return delta
     out = delta.new_zeros((n, delta.shape[1]))
@@ -624,9 +637,9 @@ class IncAdd(StoredOp):
         super().__init__(name, a.level, a.channels, (a, b))
 
     def __call__(self, ctx: StepContext, a: Msg, b: Msg) -> Msg:  # type: ignore[override]
-        rows, pos = _align((a, b))
+        rows, pos = union_rows((a, b))
         n = rows.numel()
-        out = _spread(a.delta, pos[0], n) + _spread(b.delta, pos[1], n)
+        out = spread(a.delta, pos[0], n) + spread(b.delta, pos[1], n)
         return self._emit(ctx, Msg(self.level, rows, out))
 
 
@@ -640,9 +653,9 @@ class IncConcat(IncOp):
         return torch.cat([s.value_prev(ctx, rows) for s in self.srcs], dim=1)
 
     def __call__(self, ctx: StepContext, *msgs: Msg) -> Msg:
-        rows, pos = _align(msgs)
+        rows, pos = union_rows(msgs)
         n = rows.numel()
-        return ctx.note(Msg(self.level, rows, torch.cat([_spread(m.delta, p, n) for m, p in zip(msgs, pos)], 1)))
+        return ctx.note(Msg(self.level, rows, torch.cat([spread(m.delta, p, n) for m, p in zip(msgs, pos)], 1)))
 
 
 class IncBatchNorm(IncOp):

@@ -36,6 +36,8 @@ from insconv.incremental.layers import (
     Msg,
     StepContext,
     StoredOp,
+    spread,
+    union_rows,
 )
 from insconv.incremental.neighbour import CalibrationRecorder, NeighbourWeights
 from insconv.models.segmentation import InsConvNet
@@ -79,10 +81,89 @@ class IncResidualBlock:
         return self.add(ctx, self.skip(ctx, x) if self.skip is not None else x, h)
 
 
+class LaggingInner:
+    """Schedule and pending state of the inner branch of ``level`` run every ``every``-th step.
+
+    Between its runs the down conv's residuals are summed (``down``) and the residual rows of
+    ``level`` and of every finer level collected; the level above sees the inner branch as of
+    its last run (zero on sites added since), and the net withholds the outputs of level-0
+    sites without that branch (:meth:`complete`). When it runs it takes the summed residual
+    against its own state: rows added since its last run (``n_done`` per level) count as new,
+    so it ends where running every step would have put it (exact mode: a full forward's
+    values), and the transposed convs of ``level`` and the finer levels output on the rows of
+    the whole window, so every site the window touched is reported then.
+    """
+
+    def __init__(self, level: int, every: int) -> None:
+        if every < 1:
+            raise ValueError(f"a lagging level runs every k >= 1 steps, got {every}")
+        self.level, self.every = level, every
+        self.clear()
+
+    def clear(self) -> None:
+        """Drop the window (the state was rebuilt by a full forward)."""
+        self._close()
+        self.rows: dict[int, Tensor] = {}
+        self.ran = False
+
+    def _close(self) -> None:
+        self.waited = 0
+        self.down: Msg | None = None
+        self.n_done: dict[int, int] = {}
+
+    @property
+    def pending(self) -> bool:
+        return self.down is not None
+
+    def add_rows(self, level: int, rows: Tensor) -> None:
+        """Collect this step's residual rows of ``level`` (``<= self.level``)."""
+        old = self.rows.get(level)
+        self.rows[level] = rows if old is None else torch.unique(torch.cat([old, rows]))
+
+    def take_rows(self, level: int) -> Tensor:
+        """The window's residual rows of ``level`` (at the step the inner branch runs)."""
+        return self.rows.pop(level)
+
+    def collect(self, ctx: StepContext, d: Msg, skip_rows: Tensor) -> bool:
+        """Add one step's down-conv residual ``d`` and skip rows; True when the inner branch
+        runs in this step."""
+        if self.down is None:  # first step of a window: the inner state is that of the last step
+            self.n_done = {lvl: ctx.n_prev[lvl] for lvl in range(self.level, ctx.pyr.num_levels)}
+        else:
+            rows, pos = union_rows((self.down, d))
+            n = rows.numel()
+            d = Msg(d.level, rows, spread(self.down.delta, pos[0], n) + spread(d.delta, pos[1], n))
+        self.down = d
+        self.add_rows(self.level, skip_rows)
+        self.waited += 1
+        return self.waited >= self.every
+
+    def run(self, ctx: StepContext) -> tuple[StepContext, Msg]:
+        """Close the window: the context of the lagging layers and the summed residual."""
+        ictx, d = ctx.behind(self.n_done), self.down
+        self._close()
+        self.ran = True
+        return ictx, d
+
+    def complete(self, pyr: Pyramid, rows: Tensor) -> Tensor:
+        """Bool ``[R]``: level-0 ``rows`` whose ancestor at ``level`` has its inner branch
+        (it existed when the window opened)."""
+        anc = rows
+        for lvl in range(self.level):
+            anc = pyr.parents(lvl, anc)[0]
+        return anc < self.n_done[self.level]
+
+
 class IncLevel:
-    """INS version of :class:`~insconv.models.unet.UNetLevel` (and everything below it)."""
+    """INS version of :class:`~insconv.models.unet.UNetLevel` (and everything below it).
+
+    ``window``: the :class:`LaggingInner` of this level's inner branch or of a coarser one
+    (None: every branch below runs every step).
+    """
 
     def __init__(self, mod: UNetLevel, src: IncOp, name: str) -> None:
+        self.level = src.level
+        self.window: LaggingInner | None = None
         x = src
         self.pre = []
         for i, b in enumerate(mod.pre_blocks):
@@ -112,9 +193,22 @@ class IncLevel:
             x = b(ctx, x)
         if self.inner is None:
             return x
-        d = self.down(ctx, self.down_relu.after_bn(ctx, x))
-        h = self.inner(ctx, d)
-        h = self.up(ctx, self.up_relu.after_bn(ctx, h), skip_rows=x.rows, down_rows=d.rows)
+        win = None if self.window is None or ctx.from_empty else self.window
+        lags = win is not None and win.level == self.level
+        if win is not None and not lags:
+            win.add_rows(self.level, x.rows)
+        d = self.down(ctx, self.down_relu.after_bn(ctx, x), commit=not lags)
+        if not lags:
+            h = self.inner(ctx, d)
+            skip_rows = win.take_rows(self.level) if win is not None and win.ran else x.rows
+            h = self.up(ctx, self.up_relu.after_bn(ctx, h), skip_rows=skip_rows, down_rows=d.rows)
+        elif win.collect(ctx, d, x.rows):
+            ictx, d = win.run(ctx)
+            ctx.commit(self.down, d)
+            h = self.inner(ictx, d)
+            h = self.up(ictx, self.up_relu.after_bn(ictx, h), skip_rows=win.take_rows(self.level), down_rows=d.rows)
+        else:
+            h = Msg(self.level, x.rows[:0], x.delta.new_zeros((0, self.up.channels)))
         h = self.cat(ctx, x, h)
         for b in self.post:
             h = b(ctx, h)
@@ -139,14 +233,17 @@ class IncrementalNet:
     :mod:`insconv.incremental.layers`). neighbour: per-SSC-layer
     :class:`NeighbourWeights` for ``ins_np`` (missing layers use no propagation).
     up_rule: ``"restrict"`` | ``"siblings"`` (transposed-conv output set in ``ins`` modes).
+    coarse_from / coarse_every: levels ``>= coarse_from`` run every ``coarse_every``-th step
+    (:meth:`set_coarse_lag`; default: every step).
 
     API: :meth:`reset` (full forward, fills every cache), :meth:`step` (residual update),
     :meth:`refresh` (full forward of the current scene), :meth:`remove`, :meth:`outputs`,
-    :meth:`scene`, :meth:`memory_report`.
+    :meth:`scene`, :meth:`memory_report`, :meth:`flush` (run a lagging window now).
     """
 
     def __init__(self, model: InsConvNet, mode: str = "ins",
-                 neighbour: dict[str, NeighbourWeights] | None = None, up_rule: str = "restrict") -> None:
+                 neighbour: dict[str, NeighbourWeights] | None = None, up_rule: str = "restrict",
+                 coarse_from: int | None = None, coarse_every: int = 1) -> None:
         if not isinstance(model, InsConvNet):
             raise ValueError(f"model must be an InsConvNet, got {type(model).__name__}")
         self.model = model.eval()
@@ -170,7 +267,9 @@ class IncrementalNet:
         self.stored_ops = [op for op in self.ops if isinstance(op, StoredOp) and op.stored]
         self.set_neighbour_weights(neighbour or {})
         self.last_stats: dict = {}
+        self._window: LaggingInner | None = None
         self._clear()
+        self.set_coarse_lag(coarse_from, coarse_every)
 
     # -- configuration ---------------------------------------------------------------------
     @staticmethod
@@ -207,12 +306,43 @@ class IncrementalNet:
     def neighbour_weights(self) -> dict[str, NeighbourWeights]:
         return {n: op.neighbour for n, op in self.ssc_layers.items() if op.neighbour is not None}
 
+    def set_coarse_lag(self, from_level: int | None, every: int = 1) -> None:
+        """Run levels ``>= from_level`` (1 .. levels-1) only every ``every``-th :meth:`step`
+        (None or ``every = 1``: every step; see :class:`LaggingInner`). A pending window runs
+        first (:meth:`flush`)."""
+        if from_level is not None and not 1 <= from_level < self.num_levels:
+            raise ValueError(f"coarse_from must be in 1..{self.num_levels - 1}, got {from_level}")
+        if every < 1:
+            raise ValueError(f"coarse_every must be >= 1, got {every}")
+        self.flush()
+        window = None if from_level is None or every == 1 else LaggingInner(from_level - 1, every)
+        level = self.body
+        while level is not None:
+            level.window = window if window is not None and level.level <= window.level else None
+            level = level.inner
+        self._window = window
+
+    @property
+    def coarse_lag(self) -> tuple[int, int] | None:
+        """``(from_level, every)`` of the coarse lag, or None."""
+        return None if self._window is None else (self._window.level + 1, self._window.every)
+
+    def flush(self) -> IncrementalOutput | None:
+        """Run the lagging coarse levels now on what they have waited for (no input voxels);
+        outputs at every site the window touched, None when nothing is pending."""
+        if self._window is None or not self._window.pending:
+            return None
+        empty = torch.zeros(0, 4, dtype=torch.int32, device=self.device)
+        return self.step(empty, torch.zeros(0, self.input.channels, dtype=self.dtype), run_coarse=True)
+
     @property
     def num_sites(self) -> int:
         return self.pyr.levels[0].n
 
     # -- state -------------------------------------------------------------------------------
     def _clear(self) -> None:
+        if self._window is not None:
+            self._window.clear()
         self.pyr = Pyramid(self.num_levels, self.device)
         for op in self.stored_ops:
             op.allocate(self.dtype, self.device)
@@ -240,6 +370,8 @@ class IncrementalNet:
         t0 = time.perf_counter()
         with torch.no_grad():
             self.pyr.begin_step()
+            if self._window is not None:
+                self._window.ran = False
             rows = self.pyr.add_sites(coords)
             order = torch.argsort(rows)
             rows, feats = rows[order], feats[order]
@@ -251,6 +383,10 @@ class IncrementalNet:
             x = self.stem(ctx, x)
             x = self.body(ctx, x)
             f = self.features.after_bn(ctx, x)
+            win = self._window
+            if win is not None and win.pending and not win.ran:  # withhold sites without a coarse branch
+                keep = win.complete(self.pyr, f.rows)
+                f = Msg(0, f.rows[keep], f.delta[keep])
             feat = self.features.value_prev(ctx, f.rows) + f.delta
             out = self._heads(f.rows, feat)
             ctx.finish()
@@ -273,12 +409,13 @@ class IncrementalNet:
         return self._run(coords, feats, self.mode, True, None)
 
     def step(self, coords: Tensor, feats: Tensor, mode: str | None = None,
-             recorder: CalibrationRecorder | None = None) -> IncrementalOutput:
+             recorder: CalibrationRecorder | None = None, run_coarse: bool = False) -> IncrementalOutput:
         """Incremental update from new / changed voxels ``coords [K, 4]`` with their new full
         features ``feats [K, C_in]`` (unchanged voxels may be included: zero residual, but
         they join the residual set). New coordinates are added to the scene. Returns outputs
         at the updated sites (the final level-0 residual set). ``recorder`` (exact mode)
-        collects neighbour-propagation calibration samples."""
+        collects neighbour-propagation calibration samples. ``run_coarse``: a coarse lag's
+        levels run in this step whatever their schedule (see :meth:`set_coarse_lag`)."""
         mode = self._check_mode(mode or self.mode)
         coords, feats = self._check_input(coords, feats)
         if self.num_sites == 0:
@@ -286,6 +423,8 @@ class IncrementalNet:
         if self._removed.numel():
             keys = pack_keys(coords)
             self._removed = self._removed[~torch.isin(self._removed, keys)]
+        if run_coarse and self._window is not None:
+            self._window.waited = self._window.every - 1
         return self._run(coords, feats, mode, False, recorder)
 
     def remove(self, coords: Tensor) -> int:

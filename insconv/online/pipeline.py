@@ -71,7 +71,9 @@ class PipelineConfig:
     enlargement of the frustum in which uncertain voxels are added (image fraction / metres).
     context_radius: ``ins`` / ``ins_np`` only: voxels within this many voxels (Chebyshev) of
     the selected input join it with their current features, i.e. zero residual (0 = the
-    paper's selection; see docs/ONLINE.md). refresh_every: full refresh period in frames
+    paper's selection; see docs/ONLINE.md). coarse_from / coarse_every: incremental methods:
+    UNet levels ``>= coarse_from`` run only every ``coarse_every``-th step and then catch up
+    on the summed change (None / 1: every step; see docs/ONLINE.md). refresh_every: full refresh period in frames
     (0 = never). use_refresh_outputs: whether a refresh's full outputs replace the frame's
     outputs. block_size: edge of the ``blocks`` method's blocks in voxels. force_majority:
     instance-majority semantic labels.
@@ -87,6 +89,8 @@ class PipelineConfig:
     surround_pixel_margin: float = 0.25
     surround_depth_margin: float = 0.5
     context_radius: int = 2
+    coarse_from: int | None = None
+    coarse_every: int = 1
     refresh_every: int = 100
     use_refresh_outputs: bool = False
     block_size: int = 16
@@ -102,6 +106,9 @@ class PipelineConfig:
             raise ValueError(f"theta must lie in [0, 1], got {self.theta}")
         if self.refresh_every < 0 or self.drift_every < 0 or self.context_radius < 0:
             raise ValueError("refresh_every, drift_every and context_radius must be >= 0")
+        if self.coarse_every < 1 or (self.coarse_from is not None and self.coarse_from < 1):
+            raise ValueError(f"coarse_every must be >= 1 and coarse_from >= 1 or null, got "
+                             f"{self.coarse_every}, {self.coarse_from}")
         if self.block_size < 1:
             raise ValueError(f"block_size must be >= 1, got {self.block_size}")
 
@@ -225,6 +232,8 @@ class OnlinePipeline:
             want = "an IncrementalNetwork" if config.incremental else "a PlainNetwork"
             raise ValueError(f"method {config.method!r} needs {want}, got {type(network).__name__}")
         self.network = network
+        if config.incremental and (config.coarse_from is not None and config.coarse_every > 1):
+            network.set_coarse_lag(config.coarse_from, config.coarse_every)
         if reference is None:
             reference = network.reference if config.incremental else network
         self.reference = reference
@@ -338,7 +347,7 @@ class OnlinePipeline:
                 rec.num_added, rec.num_dropped = sel.num_added, sel.num_dropped
                 rec.num_context = rec.num_input - sel.num_selected
             with timer("network"):
-                out_rows, out = self._infer(in_rows, coords, feats)
+                out_rows, out = self._infer(in_rows, coords, feats, complete=refresh)
             if refresh:
                 if self.measure_drift:  # the network's own estimate just before the refresh
                     pre_refresh = self.network.estimate()
@@ -352,10 +361,39 @@ class OnlinePipeline:
             before = rec.refreshed and not cfg.use_refresh_outputs
             self._measure(rec, out_rows, full_out if before else None, pre_refresh)
         self._after_refresh = rec.refreshed
-        if out_rows.numel() == 0:
-            rec.timings = timer.times
-            return rec
+        self._segment(out_rows, out, timer)
+        rec.num_instances = len(self.instance_fusion)
+        rec.timings = timer.times
+        return rec
 
+    def finish(self, rec: FrameRecord | None = None) -> bool:
+        """End of a sequence: run what the network still holds back (the pending window of a
+        coarse lag, ``coarse_every > 1``) and segment its outputs like a frame's. Its stage
+        times are added to ``rec`` (the last frame's record). True when there was work."""
+        flush = getattr(self.network, "flush", None) if self.config.incremental else None
+        if not (self._started and callable(flush)):
+            return False
+        timer = _Timer(self.device)
+        with timer("network"):
+            full = flush()
+        if full is None:
+            return False
+        out_rows, out = self._rows_of(full)
+        if out_rows.numel():
+            self._store(out_rows, out)
+        self._segment(out_rows, out, timer)
+        if rec is not None:
+            for stage, t in timer.times.items():
+                rec.timings[stage] = rec.timings.get(stage, 0.0) + t
+            rec.num_updated += int(out_rows.numel())
+            rec.num_instances = len(self.instance_fusion)
+        return True
+
+    def _segment(self, out_rows: Tensor, out: SegmentationOutput, timer: _Timer) -> None:
+        """Cluster the network outputs at ``out_rows``, fuse instances and semantics."""
+        if out_rows.numel() == 0:
+            return
+        cfg = self.config
         keys = self.scene.keys(out_rows)
         probs = torch.softmax(out.logits, dim=1)
         pred = probs.argmax(dim=1)
@@ -374,9 +412,6 @@ class OnlinePipeline:
                     obs = probs.clone()
                     obs[differ] = torch.nn.functional.one_hot(forced[differ], probs.shape[1]).to(probs.dtype)
             self.semantic_fusion.update(keys, obs)
-        rec.num_instances = len(self.instance_fusion)
-        rec.timings = timer.times
-        return rec
 
     # ---------------------------------------------------------------- methods
     def _block_key(self, grid: np.ndarray) -> np.ndarray:
@@ -433,12 +468,18 @@ class OnlinePipeline:
             rows, out = rows[ok], take(out, torch.nonzero(ok).squeeze(1))
         return rows, out
 
-    def _infer(self, rows: Tensor, coords: Tensor, feats: Tensor) -> tuple[Tensor, SegmentationOutput]:
-        """Run the network; ``(updated rows [U], outputs at them)``."""
+    def _infer(self, rows: Tensor, coords: Tensor, feats: Tensor,
+               complete: bool = False) -> tuple[Tensor, SegmentationOutput | None]:
+        """Run the network; ``(updated rows [U], outputs at them)``. ``complete``: an
+        incremental network holds nothing back (before a refresh, whose outputs are not used)."""
+        if self.config.incremental:
+            if rows.numel() == 0:
+                full = self.network.flush() if complete else None
+                return (rows, None) if full is None else self._rows_of(full)
+            kw = {"complete": True} if complete else {}
+            return self._rows_of(self.network.step(coords, feats, **kw))
         if rows.numel() == 0:
             return rows, None
-        if self.config.incremental:
-            return self._rows_of(self.network.step(coords, feats))
         out, order = self.network.forward(coords, feats)
         return rows[order], out
 

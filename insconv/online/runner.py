@@ -323,6 +323,7 @@ def run_interleaved(pipelines: Mapping[str, OnlinePipeline], seq: SequenceInput,
     for label, pipe in pipelines.items():
         res = results[label]
         res.wall_seconds = wall
+        pipe.finish(res.records[-1] if res.records else None)
         if len(pipe.scene):
             res.prediction = pipe.predictions()
             res.final = evaluate_prediction(res.prediction, st.min_region_size)

@@ -125,6 +125,26 @@ class IncrementalNetwork:
         self.started = True
         return _cpu(out)
 
+    def set_coarse_lag(self, from_level: int, every: int) -> None:
+        """Run the wrapped network's levels ``>= from_level`` every ``every``-th step
+        (``IncrementalNet.set_coarse_lag``); raises if it has no such schedule."""
+        fn = getattr(self.net, "set_coarse_lag", None)
+        if not callable(fn):
+            raise ValueError(f"incremental network {type(self.net).__name__} has no coarse-level schedule "
+                             "(set_coarse_lag); set coarse_from to null")
+        fn(from_level, every)
+
+    @torch.no_grad()
+    def flush(self) -> SegmentationOutput | None:
+        """Run what the wrapped network holds back (``IncrementalNet.flush``); outputs at the
+        updated sites, None when nothing is pending or the network has no such work."""
+        fn = getattr(self.net, "flush", None)
+        if not self.started or not callable(fn):
+            return None
+        out = fn()
+        _sync(self.device)
+        return None if out is None else _cpu(out)
+
     @torch.no_grad()
     def estimate(self) -> SegmentationOutput | None:
         """The network's current output estimate at every site (None if it cannot report it)."""
@@ -139,11 +159,13 @@ class IncrementalNetwork:
         return int(report()["total_bytes"]) if callable(report) else 0
 
     @torch.no_grad()
-    def step(self, coords: Tensor, feats: Tensor) -> SegmentationOutput:
-        """Incremental update from ``coords [M, 4]`` / ``feats [M, C]``; outputs at updated sites."""
+    def step(self, coords: Tensor, feats: Tensor, complete: bool = False) -> SegmentationOutput:
+        """Incremental update from ``coords [M, 4]`` / ``feats [M, C]``; outputs at updated sites.
+        ``complete``: nothing is held back in this step (a coarse lag's levels run)."""
         if not self.started:
             raise RuntimeError("IncrementalNetwork.step before reset")
-        out = self.net.step(coords.to(self.device), feats.to(self.device, torch.float32))
+        kw = {"run_coarse": True} if complete and getattr(self.net, "coarse_lag", None) is not None else {}
+        out = self.net.step(coords.to(self.device), feats.to(self.device, torch.float32), **kw)
         _sync(self.device)
         return _cpu(out)
 

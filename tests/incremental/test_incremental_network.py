@@ -73,6 +73,84 @@ def test_ins_without_truncation_equals_full(mode, rule):
         assert _max_err(net, model)["features"] < 1e-9
 
 
+@pytest.mark.parametrize("coarse_from,every", [(1, 3), (2, 2), (3, 4)])
+def test_coarse_lag_exact_equals_full_whenever_the_coarse_levels_run(coarse_from, every):
+    """Levels >= coarse_from run every k-th step on the summed change: exact mode equals a full
+    forward after those steps and after flush(), and lags in between."""
+    model = tiny_model(torch.float64, m=4, levels=4, reps=2, seed=8)
+    seq = scene_sequence(frames=12, size=14, seed=8)  # 11 steps: the last one lags
+    net = IncrementalNet(model, mode="exact", coarse_from=coarse_from, coarse_every=every)
+    assert net.coarse_lag == (coarse_from, every)
+    net.reset(seq.frames[0].coords, seq.frames[0].feats)
+    lagging = []
+    for i, fr in enumerate(seq.frames[1:], 1):
+        net.step(fr.coords, fr.feats)
+        err = _max_err(net, model)["features"]
+        if i % every == 0:
+            assert err < 1e-9, (i, err)
+        else:
+            lagging.append(err)
+    assert max(lagging) > 1e-7  # the fine levels did see a stale coarse branch
+    assert net.flush() is not None and _max_err(net, model)["features"] < 1e-9
+    assert net.flush() is None  # nothing pending
+
+
+def test_coarse_lag_withholds_sites_without_their_coarse_branch_until_it_runs():
+    model = tiny_model(torch.float64, m=4, levels=4, seed=11)
+    seq = scene_sequence(frames=9, size=14, seed=11)
+    net = IncrementalNet(model, mode="ins", coarse_from=2, coarse_every=3)
+    net.reset(seq.frames[0].coords, seq.frames[0].feats)
+    waiting, withheld = set(), 0
+    for i, fr in enumerate(seq.frames[1:], 1):
+        n0 = net.num_sites
+        out = net.step(fr.coords, fr.feats)
+        reported = set(out.rows.tolist())
+        if i % 3:
+            waiting |= set(range(n0, net.num_sites)) - reported
+            withheld = max(withheld, len(waiting))
+            assert not (waiting & reported)
+        else:  # the window ran: every site it touched is reported
+            assert waiting <= reported
+            waiting = set()
+    assert withheld > 0 and waiting
+    assert waiting <= set(net.flush().rows.tolist())
+
+
+def test_coarse_lag_without_truncation_makes_ins_exact_when_it_runs():
+    model = tiny_model(torch.float64, levels=3, seed=9)
+    seq = scene_sequence(frames=7, seed=9)
+    net = IncrementalNet(model, mode="ins_np", coarse_from=1, coarse_every=2)
+    net.reset(seq.frames[0].coords, seq.frames[0].feats)
+    for i, fr in enumerate(seq.frames[1:], 1):
+        coords, feats = (t.clone() for t in net.scene())
+        rows = net.pyr.levels[0].sites.lookup(fr.coords)
+        known = rows >= 0
+        feats[rows[known]] = fr.feats[known]
+        net.step(torch.cat([coords, fr.coords[~known]]), torch.cat([feats, fr.feats[~known]]))
+        if i % 2 == 0:
+            assert _max_err(net, model)["features"] < 1e-9
+
+
+def test_coarse_lag_schedule_changes_and_resets():
+    model = tiny_model(torch.float64, levels=3, seed=10)
+    seq = scene_sequence(frames=4, seed=10)
+    with pytest.raises(ValueError, match="coarse_from"):
+        IncrementalNet(model, coarse_from=3, coarse_every=2)
+    with pytest.raises(ValueError, match="every"):
+        IncrementalNet(model, coarse_from=1, coarse_every=0)
+    net = IncrementalNet(model, mode="exact", coarse_from=1, coarse_every=5)
+    net.reset(seq.frames[0].coords, seq.frames[0].feats)
+    net.step(seq.frames[1].coords, seq.frames[1].feats)
+    assert _max_err(net, model)["features"] > 1e-7
+    net.set_coarse_lag(None)  # the pending window runs before the schedule goes
+    assert net.coarse_lag is None and _max_err(net, model)["features"] < 1e-9
+    net.set_coarse_lag(2, 3)
+    net.step(seq.frames[2].coords, seq.frames[2].feats)
+    net.reset(seq.frames[3].coords, seq.frames[3].feats)  # drops the pending window
+    assert net.flush() is None and _max_err(net, model)["features"] < 1e-9
+    assert net.coarse_lag == (2, 3)
+
+
 def test_ins_truncates_and_stays_within_residual_set():
     model = tiny_model(torch.float64, seed=4)
     seq = scene_sequence(frames=4, seed=4)

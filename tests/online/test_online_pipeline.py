@@ -38,13 +38,15 @@ def _pipeline(method: str, uncertainty: bool = False, model=None, recon=None, **
     return OnlinePipeline(cfg, _network(method, model), recon or tiny_recon(), clusterer=tiny_clusterer())
 
 
-def _run(pipe: OnlinePipeline, seq, frames=None):
+def _run(pipe: OnlinePipeline, seq, frames=None, finish=True):
     pipe.labeler = seq.labeler
     pipe.reset()
     recs = []
     for i in range(frames or len(seq.frames)):
         fr = seq.frames.frame(i)
         recs.append(pipe.process(fr.depth, fr.color, seq.frames.intrinsic, seq.frames.pose(i), i))
+    if finish:
+        pipe.finish(recs[-1])
     return recs
 
 
@@ -150,6 +152,32 @@ def test_exact_mode_matches_full_forward_every_frame(seq):
         assert err["network"]["max_abs"] < 1e-4  # the network's own estimate at every site
 
 
+def test_coarse_lag_catches_up_with_the_full_forward_when_it_runs(seq):
+    recon = tiny_recon(color_threshold=0.0, tsdf_threshold=0.0)
+    pipe = _pipeline("exact", recon=recon, refresh_every=0, drift_every=1, coarse_from=1, coarse_every=2)
+    assert pipe.network.net.coarse_lag == (1, 2)
+    recs = _run(pipe, seq, frames=6)
+    errs = [r.drift["periodic"]["network"]["max_abs"] for r in recs[1:]]  # frame 0 is the reset
+    assert max(errs[1::2]) < 1e-4, errs  # steps 2 and 4 ran the coarse levels
+    assert min(errs[0::2]) > 1e-6, errs  # steps 1, 3, 5 left them waiting
+
+
+def test_coarse_lag_holds_new_voxels_back_until_the_window_or_finish(seq):
+    pipe = _pipeline("ins_np", True, refresh_every=0, coarse_from=1, coarse_every=3)
+    recs = _run(pipe, seq, finish=False)  # 7 steps: the coarse levels ran at steps 3 and 6
+    assert np.isnan(pipe.uncertainty).any()  # step 7's new voxels wait for the window
+    assert pipe.predictions().num_unpredicted > 0
+    updated = recs[-1].num_updated
+    assert pipe.finish(recs[-1])
+    assert recs[-1].num_updated > updated and not pipe.finish(recs[-1])
+    assert pipe.predictions().num_unpredicted == 0 and not np.isnan(pipe.uncertainty).any()
+    # a refresh (here on the last frame) first runs what the lag held back: its outputs are not used
+    pipe = _pipeline("ins_np", True, refresh_every=8, coarse_from=1, coarse_every=3)
+    recs = _run(pipe, seq, finish=False)
+    assert recs[-1].refreshed and recs[-1].num_updated > 0
+    assert pipe.predictions().num_unpredicted == 0 and not pipe.finish(recs[-1])
+
+
 def test_ins_error_is_reset_by_refresh_outputs(seq):
     pipe = _pipeline("ins", refresh_every=4, use_refresh_outputs=True, drift_every=1)
     recs = _run(pipe, seq, frames=6)
@@ -226,11 +254,25 @@ def test_state_memory_grows_only_with_voxels(seq):
     assert len({s for s in sizes}) == 1
 
 
+class _NoSchedule:
+    """An incremental network with reset / step only."""
+
+    def reset(self, coords, feats):
+        raise NotImplementedError
+
+    step = reset
+
+
 def test_method_and_network_must_agree():
     with pytest.raises(ValueError, match="needs an IncrementalNetwork"):
         OnlinePipeline(PipelineConfig(method="ins"), PlainNetwork(tiny_model()), tiny_recon())
     with pytest.raises(ValueError, match="method must be one of"):
         PipelineConfig(method="nope")
+    with pytest.raises(ValueError, match="coarse_every must be >= 1"):
+        PipelineConfig(method="ins", coarse_from=2, coarse_every=0)
+    with pytest.raises(ValueError, match="no coarse-level schedule"):
+        OnlinePipeline(PipelineConfig(method="ins", coarse_from=2, coarse_every=2),
+                       IncrementalNetwork(_NoSchedule()), tiny_recon())
     with pytest.raises(ValueError, match="give 4 channels but the network expects 3"):
         OnlinePipeline(PipelineConfig(method="full"), PlainNetwork(tiny_model()), tiny_recon(),
                        feature_names=("color", "tsdf"))
