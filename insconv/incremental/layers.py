@@ -696,6 +696,8 @@ class IncBatchNorm(IncOp):
 
     def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
         scale, shift = self._affine(ctx, msg.delta.dtype)
+        if ctx.from_empty:  # every row is new
+            return ctx.note(Msg(self.level, msg.rows, torch.addcmul(shift, msg.delta, scale)))
         out = _bias_on_new(ctx, msg.delta * scale, self.level, msg.rows, shift)
         return ctx.note(Msg(self.level, msg.rows, out))
 
@@ -738,6 +740,8 @@ class IncPointwise(IncOp):
         return self._memo_prev(ctx, rows, lambda: self._g_prev(ctx, rows, self.srcs[0].value_prev(ctx, rows)))
 
     def __call__(self, ctx: StepContext, msg: Msg) -> Msg:  # type: ignore[override]
+        if ctx.from_empty:  # previous values are all 0: the plain layer
+            return ctx.note(Msg(self.level, msg.rows, self.fn(msg.delta)))
         x_prev = self.srcs[0].value_prev(ctx, msg.rows)
         y_prev = self._memo_prev(ctx, msg.rows, lambda: self._g_prev(ctx, msg.rows, x_prev))
         return ctx.note(Msg(self.level, msg.rows, self.fn(x_prev + msg.delta) - y_prev))
@@ -750,6 +754,8 @@ class IncPointwise(IncOp):
         if not isinstance(bn, IncBatchNorm):
             raise TypeError(f"{self.name}: after_bn needs a BatchNorm source, got {type(bn).__name__}")
         scale, shift = bn._affine(ctx, msg.delta.dtype)
+        if ctx.from_empty:  # previous values are all 0: the plain BatchNorm + activation
+            return ctx.note(Msg(self.level, msg.rows, self.fn(torch.addcmul(shift, msg.delta, scale))))
         c = bn.srcs[0].value_prev(ctx, msg.rows)
         y_prev = self._memo_prev(ctx, msg.rows,
                                  lambda: ctx.zero_new(self.level, msg.rows, self.fn(torch.addcmul(shift, c, scale))))
