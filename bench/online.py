@@ -67,9 +67,9 @@ def add_bench_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--theta", type=float, default=0.4, help="uncertainty threshold of the selection")
     ap.add_argument("--context-radius", type=int, default=PipelineConfig.context_radius,
                     help="voxels within k voxels of the input join it (0: the paper's selection)")
-    ap.add_argument("--coarse-from", type=int, default=None,
-                    help="UNet levels >= this run only every --coarse-every steps (default: every step)")
-    ap.add_argument("--coarse-every", type=int, default=1)
+    ap.add_argument("--coarse-from", type=lambda v: None if v == "none" else int(v), default=PipelineConfig.coarse_from,
+                    help="UNet levels >= this run only every --coarse-every steps ('none': every step, the paper)")
+    ap.add_argument("--coarse-every", type=int, default=PipelineConfig.coarse_every)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--room-seed", type=int, default=0)
@@ -184,7 +184,8 @@ def main() -> None:
 
     room, seq, labeler = bench_sequence(args)
 
-    lag = f"coarse levels >= {args.coarse_from} every {args.coarse_every} steps, " if args.coarse_from else ""
+    lag = (f"coarse levels >= {args.coarse_from} every {args.coarse_every} steps, "
+           if args.coarse_from is not None and args.coarse_every > 1 else "no coarse lag, ")
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
           f"theta {args.theta}, context radius {args.context_radius}, refresh every {args.refresh_every}, "

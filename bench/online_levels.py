@@ -94,16 +94,16 @@ class LayerTimers:
         self._saved.clear()
 
 
-def record_calls(pipe, seq) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+def record_calls(pipe, seq) -> list[tuple[str, torch.Tensor, torch.Tensor, dict]]:
     """Run ``pipe`` over ``seq``; every ``reset`` / ``step`` of its incremental network as
-    ``(name, coords [N, 4], feats [N, C])``."""
+    ``(name, coords [N, 4], feats [N, C], keyword arguments)``."""
     net, calls = pipe.network.net, []
     originals = {name: getattr(net, name) for name in ("reset", "step")}
 
     def recorder(name):
-        def call(coords, feats, *args, **kwargs):
-            calls.append((name, coords.clone(), feats.clone()))
-            return originals[name](coords, feats, *args, **kwargs)
+        def call(coords, feats, **kwargs):
+            calls.append((name, coords.clone(), feats.clone(), kwargs))
+            return originals[name](coords, feats, **kwargs)
         return call
 
     for name in originals:
@@ -121,9 +121,9 @@ def record_calls(pipe, seq) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
 def replay(net, calls) -> list[float]:
     """Seconds of every ``step`` call of ``calls`` replayed on ``net`` (resets untimed)."""
     times = []
-    for name, coords, feats in calls:
+    for name, coords, feats, kwargs in calls:
         t0 = time.perf_counter()
-        getattr(net, name)(coords, feats)
+        getattr(net, name)(coords, feats, **kwargs)
         if name == "step":
             times.append(time.perf_counter() - t0)
     return times
@@ -150,8 +150,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     room, seq, _ = bench_sequence(args)
-    calls = record_calls(build(args, args.voxels, args.method), seq)
+    pipe = build(args, args.voxels, args.method)
+    calls = record_calls(pipe, seq)
     net = bench_networks(args, parse_method(args.method)[0])[0]
+    if pipe.network.net.coarse_lag is not None:  # the same schedule: per-step costs are amortised
+        net.set_coarse_lag(*pipe.network.net.coarse_lag)
     replay(net, calls)  # warm-up (first-call allocations)
     plain = replay(net, calls)
     timers = LayerTimers()
@@ -171,7 +174,8 @@ def main() -> None:
     print(f"# bench/online_levels.py: room {room.name}, {args.frames} frames {args.width}x{args.height}, "
           f"{100 * args.voxels:.0f} cm, {args.method}, "
           f"{'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, theta {args.theta}, "
-          f"context radius {args.context_radius}, refresh every {args.refresh_every}")
+          f"context radius {args.context_radius}, coarse lag {pipe.network.net.coarse_lag} (from, every), "
+          f"refresh every {args.refresh_every}")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}; read bandwidth (matrix-vector, 64 MB) {bw:.1f} GB/s\n")
     print(f"{steps} steps: {1e3 * np.mean(plain):.1f} ms per step (median {1e3 * np.median(plain):.1f}), "

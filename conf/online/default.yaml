@@ -9,8 +9,8 @@ pipeline:
   surround_pixel_margin: 0.25  # frustum enlargement (image fraction) for adding uncertain voxels
   surround_depth_margin: 0.5   # ... and in depth (m)
   context_radius: 2            # ins / ins_np: voxels within k voxels of the input join it (0 = paper)
-  coarse_from: null            # incremental: UNet levels >= this run only every coarse_every steps
-  coarse_every: 1              #   (null / 1: every step; docs/ONLINE.md)
+  coarse_from: 1               # ins / ins_np: UNet levels >= this run only every coarse_every steps
+  coarse_every: 4              #   (null or 1: every step, the paper; docs/ONLINE.md)
   refresh_every: 100           # full forward every N frames (0 = never)
   use_refresh_outputs: false   # paper: refresh outputs only reset the caches
   block_size: 16               # 'blocks' baseline block edge (voxels)

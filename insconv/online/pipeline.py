@@ -71,9 +71,10 @@ class PipelineConfig:
     enlargement of the frustum in which uncertain voxels are added (image fraction / metres).
     context_radius: ``ins`` / ``ins_np`` only: voxels within this many voxels (Chebyshev) of
     the selected input join it with their current features, i.e. zero residual (0 = the
-    paper's selection; see docs/ONLINE.md). coarse_from / coarse_every: incremental methods:
-    UNet levels ``>= coarse_from`` run only every ``coarse_every``-th step and then catch up
-    on the summed change (None / 1: every step; see docs/ONLINE.md). refresh_every: full refresh period in frames
+    paper's selection; see docs/ONLINE.md). coarse_from / coarse_every: ``ins`` / ``ins_np``
+    only (``exact`` stays equal to a full forward every frame): UNet levels ``>= coarse_from``
+    run only every ``coarse_every``-th step and then catch up on the summed change (None / 1:
+    every step, the paper; see docs/ONLINE.md). refresh_every: full refresh period in frames
     (0 = never). use_refresh_outputs: whether a refresh's full outputs replace the frame's
     outputs. block_size: edge of the ``blocks`` method's blocks in voxels. force_majority:
     instance-majority semantic labels.
@@ -89,8 +90,8 @@ class PipelineConfig:
     surround_pixel_margin: float = 0.25
     surround_depth_margin: float = 0.5
     context_radius: int = 2
-    coarse_from: int | None = None
-    coarse_every: int = 1
+    coarse_from: int | None = 1
+    coarse_every: int = 4
     refresh_every: int = 100
     use_refresh_outputs: bool = False
     block_size: int = 16
@@ -232,7 +233,7 @@ class OnlinePipeline:
             want = "an IncrementalNetwork" if config.incremental else "a PlainNetwork"
             raise ValueError(f"method {config.method!r} needs {want}, got {type(network).__name__}")
         self.network = network
-        if config.incremental and (config.coarse_from is not None and config.coarse_every > 1):
+        if config.method in ("ins", "ins_np") and config.coarse_from is not None and config.coarse_every > 1:
             network.set_coarse_lag(config.coarse_from, config.coarse_every)
         if reference is None:
             reference = network.reference if config.incremental else network

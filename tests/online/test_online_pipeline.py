@@ -7,6 +7,7 @@ import pytest
 import torch
 from online.onlinekit import tiny_clusterer, tiny_input, tiny_model, tiny_recon
 
+from insconv.incremental import IncrementalNet
 from insconv.online.pipeline import STAGES, OnlinePipeline, PipelineConfig
 from insconv.online.selection import frustum_mask
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, incremental_from_model
@@ -33,7 +34,9 @@ def _network(method: str, model):
 
 
 def _pipeline(method: str, uncertainty: bool = False, model=None, recon=None, **kw) -> OnlinePipeline:
+    """Without the coarse lag (every step reports its updated sites) unless ``kw`` sets one."""
     model = model or tiny_model()
+    kw.setdefault("coarse_from", None)
     cfg = PipelineConfig(method=method, uncertainty=uncertainty, **kw)
     return OnlinePipeline(cfg, _network(method, model), recon or tiny_recon(), clusterer=tiny_clusterer())
 
@@ -153,9 +156,16 @@ def test_exact_mode_matches_full_forward_every_frame(seq):
 
 
 def test_coarse_lag_catches_up_with_the_full_forward_when_it_runs(seq):
+    """The pipeline sets the lag for ins / ins_np only; an exact network with a lag of its own
+    equals the full forward on the frames its window runs."""
     recon = tiny_recon(color_threshold=0.0, tsdf_threshold=0.0)
-    pipe = _pipeline("exact", recon=recon, refresh_every=0, drift_every=1, coarse_from=1, coarse_every=2)
-    assert pipe.network.net.coarse_lag == (1, 2)
+    model = tiny_model()
+    assert _pipeline("exact", model=model, coarse_from=1, coarse_every=2).network.net.coarse_lag is None
+    assert _pipeline("ins", model=model, coarse_from=1, coarse_every=2).network.net.coarse_lag == (1, 2)
+    net = IncrementalNetwork(IncrementalNet(model, mode="exact", coarse_from=1, coarse_every=2),
+                             reference=PlainNetwork(model))
+    pipe = OnlinePipeline(PipelineConfig(method="exact", refresh_every=0, drift_every=1), net, recon,
+                          clusterer=tiny_clusterer())
     recs = _run(pipe, seq, frames=6)
     errs = [r.drift["periodic"]["network"]["max_abs"] for r in recs[1:]]  # frame 0 is the reset
     assert max(errs[1::2]) < 1e-4, errs  # steps 2 and 4 ran the coarse levels
