@@ -35,6 +35,8 @@ EXTRA4 = ("full", "blocks")
 TABLE5 = ("ins", "ins_np")
 TABLE7 = ("ins_np", "ins_np+unc")
 NO_CONSISTENCY = "ins_np+unc (w/o consist.)"
+LAGGED = "ins_np+unc (coarse lag)"
+PAPER_UPDATE = {"coarse_from": None}  # the paper's rows update every level every frame
 
 PipelineFactory = Callable[..., OnlinePipeline]  # (method, uncertainty, **config overrides)
 
@@ -48,6 +50,8 @@ class AblationSpec:
     None. sequences: the evaluation sequences (synthetic val set). settings: run settings.
     out_dir: json + figures. results_md: the markdown written. setup: lines describing data,
     model and command for the header. device: where the networks run (for the Table 7 header).
+    coarse_lag: ``(from_level, every)`` of the configured pipeline, or None: the paper's rows
+    run without it, and with it ``ins_np+unc`` runs once more as configured (Table 7).
     """
 
     main: PipelineFactory
@@ -58,18 +62,21 @@ class AblationSpec:
     no_consistency: PipelineFactory | None = None
     setup: list[str] = field(default_factory=list)
     device: str = "cpu"
+    coarse_lag: tuple[int, int] | None = None
 
 
 def _factories(spec: AblationSpec) -> dict[str, Callable[[], OnlinePipeline]]:
-    """Every pipeline of the ablation; the Table 5 methods measure drift every frame (outside
-    the timed stages)."""
+    """Every pipeline of the ablation, the paper's update (no coarse lag) except the
+    :data:`LAGGED` row; the Table 5 methods measure drift every frame (outside the timed stages)."""
     out: dict[str, Callable[[], OnlinePipeline]] = {}
     for label in (*TABLE4, *EXTRA4, "ins_np+unc"):
         method, unc = parse_method(label)
         extra = {"drift_every": 1} if label in TABLE5 else {}
-        out[label] = partial(spec.main, method, unc, **extra)
+        out[label] = partial(spec.main, method, unc, **PAPER_UPDATE, **extra)
+    if spec.coarse_lag is not None:
+        out[LAGGED] = partial(spec.main, "ins_np", True)
     if spec.no_consistency is not None:
-        out[NO_CONSISTENCY] = partial(spec.no_consistency, "ins_np", True)
+        out[NO_CONSISTENCY] = partial(spec.no_consistency, "ins_np", True, **PAPER_UPDATE)
     return out
 
 
@@ -97,7 +104,7 @@ def table5_rows(runs: Mapping[str, MethodRun]) -> list[list[Any]]:
 
 def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     """Run every ablation, write ``spec.results_md`` and ``spec.out_dir/ablation.json``."""
-    labels = [*TABLE4, *EXTRA4, "ins_np+unc"]
+    labels = [*TABLE4, *EXTRA4, "ins_np+unc", *([LAGGED] if spec.coarse_lag is not None else [])]
     main = run_methods(_factories(spec), spec.sequences, spec.settings)
     nocons = main.pop(NO_CONSISTENCY, None)
 
@@ -158,10 +165,15 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
 
     md.append("\n## Table 7: uncertainty-guided input selection\n")
     rows7 = []
-    for k, name in (("ins_np", "w/o uncert."), ("ins_np+unc", "ours")):
+    names7 = [("ins_np", "w/o uncert."), ("ins_np+unc", "ours")]
+    if spec.coarse_lag is not None:
+        names7.append((LAGGED, f"ours + coarse lag (levels >= {spec.coarse_lag[0]} every {spec.coarse_lag[1]} steps)"))
+    for k, name in names7:
         t, m = main[k].timing, main[k].metrics
         rows7.append([name, m.get("miou"), m.get("ap50"), t.get("network_ms"), t.get("points")])
     md.append(md_table(["method", "mIoU", "AP50", f"network ms / frame ({spec.device})", "#pts / frame"], rows7))
+    md.append("\nThe paper's rows update every UNet level every frame; the coarse lag (our default, not "
+              "in the paper, docs/ONLINE.md) is the last row when configured.\n")
 
     md.append("\n## Accuracy vs frames integrated\n")
     md.append(f"![curves]({curve_png.relative_to(md_path.parent).as_posix()})\n")

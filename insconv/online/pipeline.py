@@ -488,8 +488,9 @@ class OnlinePipeline:
     def _measure(self, rec: FrameRecord, updated: Tensor, refresh_out: SegmentationOutput | None,
                  estimate: SegmentationOutput | None = None) -> None:
         """Error against a full forward of the scene (the refresh's, when given) of the stored
-        outputs (``all`` voxels, ``updated`` ones) and of the incremental network's own
-        estimate at every site (``network``; ``estimate`` or queried now)."""
+        outputs (``all`` voxels that have one: a coarse lag may still hold new ones back;
+        ``updated`` ones) and of the incremental network's own estimate at every site
+        (``network``; ``estimate`` or queried now)."""
         cfg = self.config
         periodic = cfg.drift_every > 0 and self.frames % cfg.drift_every == 0
         after = cfg.drift_around_refresh and self._after_refresh
@@ -504,7 +505,8 @@ class OnlinePipeline:
             g.resize(len(self.scene))
         inc_f = torch.from_numpy(self._feat.view[rows.numpy()])
         inc_l = torch.from_numpy(self._logit.view[rows.numpy()])
-        err_all = approx_error(inc_f, full.features, inc_l, full.logits)
+        have = torch.from_numpy(~np.isnan(self.uncertainty[rows.numpy()]))
+        err_all = approx_error(inc_f[have], full.features[have], inc_l[have], full.logits[have])
         pos = torch.full((len(self.scene),), -1, dtype=torch.int64)
         pos[rows] = torch.arange(rows.numel())
         upd = pos[updated]

@@ -205,23 +205,27 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "
         f"Table 6 model: {nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
         f"pipeline: theta {cfg.online.pipeline.theta}, context radius {cfg.online.pipeline.context_radius}, "
-        f"{_coarse_lag(cfg.online.pipeline)}refresh every {cfg.online.pipeline.refresh_every} frames, "
+        f"{_coarse_lag(cfg.online.pipeline, ' (last row of Table 7 only)')}"
+        f"refresh every {cfg.online.pipeline.refresh_every} frames, "
         f"alpha {cfg.online.instance_fusion.alpha}",
     ]
     if ab.get("note"):
         setup.insert(0, f"**{ab.note}**")
     out_dir = output_dir(cfg)
+    pipe = cfg.online.pipeline
+    lag = (int(pipe.coarse_from), int(pipe.coarse_every)) if _coarse_lag(pipe) else None
     spec = AblationSpec(pipeline_factory(cfg), seqs, settings_from_cfg(cfg, out_dir), out_dir,
-                        Path(ab.results), no_consistency=no_cons, setup=setup, device=str(cfg.get("device") or "cpu"))
+                        Path(ab.results), no_consistency=no_cons, setup=setup, device=str(cfg.get("device") or "cpu"),
+                        coarse_lag=lag)
     return run_ablation(spec)
 
 
-def _coarse_lag(pipe: DictConfig) -> str:
-    """``"coarse levels >= L every k steps, "`` when the coarse lag is on, else ``""``."""
+def _coarse_lag(pipe: DictConfig, where: str = "") -> str:
+    """``"coarse levels >= L every k steps<where>, "`` when the coarse lag is on, else ``""``."""
     every = int(pipe.get("coarse_every") or 1)
     if pipe.get("coarse_from") is None or every == 1:
         return ""
-    return f"coarse levels >= {pipe.coarse_from} every {every} steps, "
+    return f"coarse levels >= {pipe.coarse_from} every {every} steps{where}, "
 
 
 def _overrides() -> list[str]:

@@ -156,7 +156,10 @@ def test_ablation_writes_results_with_all_tables(tmp_path):
         "+online.ablation.no_consistency.model.reps=1", "+online.ablation.no_consistency.model.embed_dim=4",
     )
     summary = run(cfg)
-    assert set(summary["main"]) == {"frustum", "ins", "ins_np", "exact", "full", "blocks", "ins_np+unc"}
+    # the paper's rows without the coarse lag, the configured default (1 / 4) once more
+    assert set(summary["main"]) == {"frustum", "ins", "ins_np", "exact", "full", "blocks", "ins_np+unc",
+                                    "ins_np+unc (coarse lag)"}
+    assert "coarse lag (levels >= 1 every 4 steps)" in results.read_text()
     assert summary["no_consistency"]["method"] == "ins_np+unc (w/o consist.)"
     assert summary["no_consistency"]["timing"]["frames"] == 5
     # Table 5: one error measurement per frame after the first, for ins and ins_np
