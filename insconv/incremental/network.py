@@ -95,9 +95,7 @@ class LaggingInner:
     """
 
     def __init__(self, level: int, every: int) -> None:
-        if every < 1:
-            raise ValueError(f"a lagging level runs every k >= 1 steps, got {every}")
-        self.level, self.every = level, every
+        self.level, self.every = level, every  # checked by IncrementalNet.set_coarse_lag
         self.clear()
 
     def clear(self) -> None:
