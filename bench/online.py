@@ -184,7 +184,7 @@ def main() -> None:
 
     room, seq, labeler = bench_sequence(args)
 
-    lag = (f"coarse levels >= {args.coarse_from} every {args.coarse_every} steps, "
+    lag = (f"coarse levels >= {args.coarse_from} every {args.coarse_every} steps (ins / ins_np), "
            if args.coarse_from is not None and args.coarse_every > 1 else "no coarse lag, ")
     print(f"# bench/online.py: room {room.name} ({args.room_type}, seed {args.room_seed}), {args.frames} frames "
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "

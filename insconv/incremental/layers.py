@@ -628,6 +628,13 @@ def spread(delta: Tensor, p: Tensor | None, n: int) -> Tensor:
     return out
 
 
+def add_msgs(a: Msg, b: Msg) -> Msg:
+    """Sum of two residual messages of one level, on the union of their rows."""
+    rows, pos = union_rows((a, b))
+    n = rows.numel()
+    return Msg(a.level, rows, spread(a.delta, pos[0], n) + spread(b.delta, pos[1], n))
+
+
 class IncAdd(StoredOp):
     """Residual add (linear: residuals pass through; the row set is the union)."""
 
@@ -637,10 +644,7 @@ class IncAdd(StoredOp):
         super().__init__(name, a.level, a.channels, (a, b))
 
     def __call__(self, ctx: StepContext, a: Msg, b: Msg) -> Msg:  # type: ignore[override]
-        rows, pos = union_rows((a, b))
-        n = rows.numel()
-        out = spread(a.delta, pos[0], n) + spread(b.delta, pos[1], n)
-        return self._emit(ctx, Msg(self.level, rows, out))
+        return self._emit(ctx, add_msgs(a, b))
 
 
 class IncConcat(IncOp):

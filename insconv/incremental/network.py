@@ -36,8 +36,7 @@ from insconv.incremental.layers import (
     Msg,
     StepContext,
     StoredOp,
-    spread,
-    union_rows,
+    add_msgs,
 )
 from insconv.incremental.neighbour import CalibrationRecorder, NeighbourWeights
 from insconv.models.segmentation import InsConvNet
@@ -122,15 +121,17 @@ class LaggingInner:
         """The window's residual rows of ``level`` (at the step the inner branch runs)."""
         return self.rows.pop(level)
 
+    def run_next_step(self) -> None:
+        """The inner branch runs in the next step whatever the schedule."""
+        self.waited = self.every - 1
+
     def collect(self, ctx: StepContext, d: Msg, skip_rows: Tensor) -> bool:
         """Add one step's down-conv residual ``d`` and skip rows; True when the inner branch
         runs in this step."""
         if self.down is None:  # first step of a window: the inner state is that of the last step
             self.n_done = {lvl: ctx.n_prev[lvl] for lvl in range(self.level, ctx.pyr.num_levels)}
         else:
-            rows, pos = union_rows((self.down, d))
-            n = rows.numel()
-            d = Msg(d.level, rows, spread(self.down.delta, pos[0], n) + spread(d.delta, pos[1], n))
+            d = add_msgs(self.down, d)
         self.down = d
         self.add_rows(self.level, skip_rows)
         self.waited += 1
@@ -385,7 +386,7 @@ class IncrementalNet:
             if win is not None and win.pending and not win.ran:  # withhold sites without a coarse branch
                 keep = win.complete(self.pyr, f.rows)
                 f = Msg(0, f.rows[keep], f.delta[keep])
-            feat = self.features.value_prev(ctx, f.rows) + f.delta
+            feat = f.delta if from_empty else self.features.value_prev(ctx, f.rows) + f.delta
             out = self._heads(f.rows, feat)
             ctx.finish()
             self.pyr.end_step()
@@ -422,7 +423,7 @@ class IncrementalNet:
             keys = pack_keys(coords)
             self._removed = self._removed[~torch.isin(self._removed, keys)]
         if run_coarse and self._window is not None:
-            self._window.waited = self._window.every - 1
+            self._window.run_next_step()
         return self._run(coords, feats, mode, False, recorder)
 
     def remove(self, coords: Tensor) -> int:

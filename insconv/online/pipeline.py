@@ -371,12 +371,11 @@ class OnlinePipeline:
         """End of a sequence: run what the network still holds back (the pending window of a
         coarse lag, ``coarse_every > 1``) and segment its outputs like a frame's. Its stage
         times are added to ``rec`` (the last frame's record). True when there was work."""
-        flush = getattr(self.network, "flush", None) if self.config.incremental else None
-        if not (self._started and callable(flush)):
+        if not (self.config.incremental and self._started):
             return False
         timer = _Timer(self.device)
         with timer("network"):
-            full = flush()
+            full = self.network.flush()
         if full is None:
             return False
         out_rows, out = self._rows_of(full)
@@ -477,8 +476,7 @@ class OnlinePipeline:
             if rows.numel() == 0:
                 full = self.network.flush() if complete else None
                 return (rows, None) if full is None else self._rows_of(full)
-            kw = {"complete": True} if complete else {}
-            return self._rows_of(self.network.step(coords, feats, **kw))
+            return self._rows_of(self.network.step(coords, feats, complete=complete))
         if rows.numel() == 0:
             return rows, None
         out, order = self.network.forward(coords, feats)

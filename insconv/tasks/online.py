@@ -198,6 +198,7 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         no_cons = pipeline_factory(cfg2)
     source = cfg.get("artifact") or cfg.get("checkpoint") or "random weights (model=...)"
     d = cfg.data
+    lag = _coarse_lag(cfg.online.pipeline)
     setup = [
         f"command: `python eval.py --config-name online {' '.join(_overrides())}`".rstrip(),
         f"data: `{d.root}` split `{ab.split}`, {len(seqs)} sequences "
@@ -205,27 +206,23 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "
         f"Table 6 model: {nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
         f"pipeline: theta {cfg.online.pipeline.theta}, context radius {cfg.online.pipeline.context_radius}, "
-        f"{_coarse_lag(cfg.online.pipeline, ' (last row of Table 7 only)')}"
+        f"{f'coarse levels >= {lag[0]} every {lag[1]} steps (last row of Table 7 only), ' if lag else ''}"
         f"refresh every {cfg.online.pipeline.refresh_every} frames, "
         f"alpha {cfg.online.instance_fusion.alpha}",
     ]
     if ab.get("note"):
         setup.insert(0, f"**{ab.note}**")
     out_dir = output_dir(cfg)
-    pipe = cfg.online.pipeline
-    lag = (int(pipe.coarse_from), int(pipe.coarse_every)) if _coarse_lag(pipe) else None
     spec = AblationSpec(pipeline_factory(cfg), seqs, settings_from_cfg(cfg, out_dir), out_dir,
                         Path(ab.results), no_consistency=no_cons, setup=setup, device=str(cfg.get("device") or "cpu"),
                         coarse_lag=lag)
     return run_ablation(spec)
 
 
-def _coarse_lag(pipe: DictConfig, where: str = "") -> str:
-    """``"coarse levels >= L every k steps<where>, "`` when the coarse lag is on, else ``""``."""
+def _coarse_lag(pipe: DictConfig) -> tuple[int, int] | None:
+    """``(coarse_from, coarse_every)`` of the pipeline config when the coarse lag is on."""
     every = int(pipe.get("coarse_every") or 1)
-    if pipe.get("coarse_from") is None or every == 1:
-        return ""
-    return f"coarse levels >= {pipe.coarse_from} every {every} steps{where}, "
+    return None if pipe.get("coarse_from") is None or every == 1 else (int(pipe.coarse_from), every)
 
 
 def _overrides() -> list[str]:

@@ -219,9 +219,9 @@ def test_context_ring_joins_the_selected_voxels_neighbours(seq):
     for radius, pipe in pipes.items():
         orig = pipe.network.step
 
-        def step(coords, feats, _orig=orig, _r=radius):
+        def step(coords, feats, _orig=orig, _r=radius, **kw):
             inputs[_r].append(coords.clone())
-            return _orig(coords, feats)
+            return _orig(coords, feats, **kw)
 
         pipe.network.step = step
     for i in range(4):
