@@ -240,9 +240,10 @@ class OnlinePipeline:
         self.reference = reference
         self.recon_config = reconstruction or ReconstructionConfig()
         self.labeler = labeler
-        self.clusterer = clusterer or InstanceClusterer()
-        self.instance_fusion = instance_fusion or InstanceFusion()
-        self.semantic_fusion = semantic_fusion or SemanticFusion()
+        # `is None`, not `or`: the fusion states define __len__, so an empty one is falsy
+        self.clusterer = InstanceClusterer() if clusterer is None else clusterer
+        self.instance_fusion = InstanceFusion() if instance_fusion is None else instance_fusion
+        self.semantic_fusion = SemanticFusion() if semantic_fusion is None else semantic_fusion
         if config.method in ("full", "blocks"):  # labels are replaced, never accumulated
             self.semantic_fusion.mode = "latest"
         self.feature_names = tuple(feature_names)

@@ -13,7 +13,7 @@ from online.onlinekit import SCENE, write_tiny_dataset
 from insconv.data.scannet import read_ply, read_scannet_mesh
 from insconv.metrics.submission import read_instance_submission, read_semantic_submission
 from insconv.online.runner import SkippedFrameWarning, parse_method
-from insconv.tasks.online import CONF_DIR, run
+from insconv.tasks.online import CONF_DIR, pipeline_factory, run
 
 ALL_METHODS = ["full", "frustum", "blocks", "ins", "ins+unc", "ins_np", "ins_np+unc", "exact", "exact+unc"]
 
@@ -134,6 +134,18 @@ def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
         assert [s["frame"] for s in seq["skipped_frames"]] == [1, 2, 4]
         assert seq["processed"] == 3 and seq["final"]["miou"] is not None
     assert "Skipped frames: 6" in (out / "report.md").read_text()
+
+
+def test_stage_settings_of_the_config_reach_the_pipeline(tmp_path):
+    # regression: the fusion states define __len__, and an empty one used to be replaced by a
+    # default-built one (`fusion or InstanceFusion()`), dropping every configured setting
+    cfg = _cfg(tmp_path, tmp_path / "out", ["ins_np+unc"], "online.instance_fusion.contact_radius=1",
+               "online.instance_fusion.alpha=0.8", "online.semantic_fusion.mode=log",
+               "online.clustering.min_size=7")
+    pipe = pipeline_factory(cfg)(*parse_method("ins_np+unc"))
+    assert pipe.instance_fusion.contact_radius == 1 and pipe.instance_fusion.alpha == 0.8
+    assert pipe.semantic_fusion.mode == "log"
+    assert pipe.clusterer.min_size == 7
 
 
 def test_missing_data_root_and_bad_method_fail_clearly(tmp_path):
