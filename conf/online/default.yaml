@@ -46,6 +46,7 @@ instance_fusion:
   release_unassigned: true
   min_instance_size: 1
   contact_radius: null        # paper: any instance may match; k: only those owning a voxel within k voxels
+  merge_adjacent: false       # with contact_radius: merge instances within it into a target (same label, close mean)
 
 semantic_fusion:
   _target_: insconv.online.semantic_fusion.SemanticFusion

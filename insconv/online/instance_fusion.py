@@ -19,6 +19,12 @@ default) lets every ``g`` compete (the paper's rule). Under the paper's rule ``S
 for any two instances whose mean embeddings are closer than ``sqrt(-ln alpha) = 0.66``, wherever
 they are, so a network whose embeddings do not separate two look-alike objects of a room fuses
 them although the per-frame clustering kept them apart by connectivity.
+Optional adjacency merge (``merge_adjacent``, needs the contact gate; not in the paper): the
+gate stops look-alike objects from fusing across a room but also leaves the pieces of one
+object apart when a piece first appears beside, not over, its instance; with it, a global
+instance near (within ``contact_radius`` of) a current instance is merged into that instance's
+target when both carry the same majority label and ``exp(-||u_g - u_t||^2) > alpha``: the
+spatial + embedding + label rule of the per-frame clustering, applied between instances.
 Voxel keys are those of :func:`insconv.sparse.coords.pack_keys` (neighbours by key arithmetic).
 
 Rules of one :meth:`InstanceFusion.update`, in order:
@@ -39,7 +45,10 @@ Rules of one :meth:`InstanceFusion.update`, in order:
    instances that only lose voxels do not change).
 4. Global merge: an instance that is no target this frame and whose voxels (counted before the
    frame) were taken by one target ``t`` in a fraction ``> merge_ratio`` is merged into ``t``:
-   its remaining voxels, histogram and (size-weighted) mean move to ``t``.
+   its remaining voxels, histogram and (size-weighted) mean move to ``t``. With
+   ``merge_adjacent``, so is an instance that is no target, lies within ``contact_radius`` of a
+   current instance with target ``t``, has ``t``'s majority label and a mean embedding with
+   ``exp(-||u_g - u_t||^2) > alpha`` (ties: the nearest ``t`` in embedding, then the lower id).
 5. Instances left with fewer than ``min_instance_size`` voxels are removed (their voxels freed).
 
 Global ids are positive, increasing and never reused.
@@ -106,6 +115,8 @@ class InstanceFusion:
         min_instance_size: instances smaller than this after an update are removed.
         contact_radius: voxels (Chebyshev) within which a global instance must own a voxel to
             be matched; None: no spatial gate (the paper).
+        merge_adjacent: merge global instances near a current instance into its target (same
+            label, close mean embedding); needs ``contact_radius``.
     """
 
     def __init__(
@@ -117,6 +128,7 @@ class InstanceFusion:
         release_unassigned: bool = True,
         min_instance_size: int = 1,
         contact_radius: int | None = None,
+        merge_adjacent: bool = False,
     ) -> None:
         if not 0.0 <= float(alpha):
             raise ValueError(f"alpha must be >= 0, got {alpha}")
@@ -137,6 +149,9 @@ class InstanceFusion:
         self.release_unassigned = bool(release_unassigned)
         self.min_instance_size = int(min_instance_size)
         self.contact_radius = None if contact_radius is None else int(contact_radius)
+        if merge_adjacent and self.contact_radius is None:
+            raise ValueError("merge_adjacent needs a contact_radius (the distance that makes instances adjacent)")
+        self.merge_adjacent = bool(merge_adjacent)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -271,6 +286,37 @@ class InstanceFusion:
         out[self._owner[pos[found]], j[found]] = True
         return out
 
+    def _absorb(self, g: int, t: int) -> None:
+        """Move instance ``g``'s voxels count, histogram and (size-weighted) mean into ``t``
+        (the voxel table is remapped by the caller)."""
+        r = float(self._size[g])
+        if r > 0:
+            s = float(self._size[t])
+            self._means[t] = (s * self._means[t] + r * self._means[g]) / (s + r)
+            self._hist[t] += self._hist[g]
+            self._size[t] += self._size[g]
+        self._hist[g] = 0
+        self._size[g] = 0
+        self._alive[g] = False
+
+    def _adjacent_merges(self, contact: Tensor, tgt: Tensor, exclude: set[int]) -> dict[int, int]:
+        """``{g: t}``: live instances ``g`` (not in ``exclude``) near a current instance with
+        target ``t`` that share ``t``'s majority label and whose mean embedding is close to it."""
+        g_idx, j_idx = torch.nonzero(contact, as_tuple=True)
+        t_idx = tgt[1:][j_idx]
+        ok = (t_idx > 0) & (g_idx != t_idx) & self._alive[g_idx]
+        g_idx, t_idx = g_idx[ok], t_idx[ok]
+        if g_idx.numel() == 0:
+            return {}
+        label = self._majority()
+        d2 = ((self._means[g_idx] - self._means[t_idx]) ** 2).sum(dim=1)
+        ok = (label[g_idx] == label[t_idx]) & (label[g_idx] >= 0) & (torch.exp(-d2) > self.alpha)
+        out: dict[int, int] = {}
+        for _, g, t in sorted(zip(d2[ok].tolist(), g_idx[ok].tolist(), t_idx[ok].tolist())):
+            if g not in exclude and g not in out:
+                out[g] = t
+        return out
+
     def update(self, keys, instance_ids, means, voxel_labels) -> FusionStep:
         """Fuse one frame's instances.
 
@@ -302,6 +348,10 @@ class InstanceFusion:
         n_j = torch.bincount(ids, minlength=kk + 1)[1:]
         size_before = self._size.clone()
 
+        contact = None
+        if self.contact_radius is not None and kk and self._keys.numel():
+            contact = self._contact(keys, ids, kk, cap)  # [cap, K], owners before the frame
+
         # 1. matching
         target = [0] * kk
         created = [False] * kk
@@ -320,8 +370,8 @@ class InstanceFusion:
                 norm = self._size[alive_ids].clamp(min=1).to(torch.float32).unsqueeze(1)
             sim = (1.0 + overlap / (2.0 * norm)) * torch.exp(-d2)
             sim[:, n_j == 0] = -1.0
-            if self.contact_radius is not None:
-                sim[~self._contact(keys, ids, kk, cap)[alive_ids]] = -1.0
+            if contact is not None:
+                sim[~contact[alive_ids]] = -1.0
             rows, cols = torch.nonzero(sim > self.alpha, as_tuple=True)
             cand = sorted(
                 zip((-sim[rows, cols]).tolist(), alive_ids[rows].tolist(), cols.tolist())
@@ -398,18 +448,14 @@ class InstanceFusion:
             for g in sorted(best):
                 cnt, t = best[g]
                 if cnt > self.merge_ratio * int(size_before[g]):
-                    r = float(self._size[g])
-                    if r > 0:
-                        s = float(self._size[t])
-                        self._means[t] = (s * self._means[t] + r * self._means[g]) / (s + r)
-                        self._hist[t] += self._hist[g]
-                        self._size[t] += self._size[g]
-                    self._hist[g] = 0
-                    self._size[g] = 0
-                    self._alive[g] = False
-                    remap[g] = t
-                    remapped = True
                     merged[g] = t
+        if self.merge_adjacent and contact is not None:
+            for g, t in self._adjacent_merges(contact, tgt, set(target) | set(merged)).items():
+                merged.setdefault(g, t)
+        for g in sorted(merged):
+            self._absorb(g, merged[g])
+            remap[g] = merged[g]
+            remapped = True
 
         # 5. remove instances that became too small
         small = torch.nonzero(self._alive & (self._size < self.min_instance_size)).squeeze(1)

@@ -168,16 +168,17 @@ def plot_timing_bars(timings: Mapping[str, Mapping[str, Any]], path: Path, title
 
 
 def metrics_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
-    """``[method, mIoU, mAcc, AP, AP50, AP25, FPS, points/frame, skipped]`` per method run."""
+    """``[method, mIoU, mAcc, AP, AP50, AP25, AP50 any class, FPS, points/frame, skipped]`` per
+    method run."""
     rows = []
     for label, run in runs.items():
         m, t = run.metrics, run.timing
         rows.append([label, m.get("miou"), m.get("macc"), m.get("ap"), m.get("ap50"), m.get("ap25"),
-                     t.get("segmentation_fps"), t.get("points"), run.skipped])  # fmt: skip
+                     m.get("ap50_any"), t.get("segmentation_fps"), t.get("points"), run.skipped])  # fmt: skip
     return rows
 
 
-METRIC_HEADERS = ["method", "mIoU", "mAcc", "AP", "AP50", "AP25", "FPS", "points/frame", "skipped frames"]
+METRIC_HEADERS = ["method", "mIoU", "mAcc", "AP", "AP50", "AP25", "AP50 any class", "FPS", "points/frame", "skipped frames"]
 
 
 def drift_rows(runs: Mapping[str, Any]) -> list[list[Any]]:

@@ -123,6 +123,8 @@ class SceneEvaluator:
         self.ap = InstanceAPEvaluator(
             thing_classes=THING_CLASSES, min_region_size=min_region_size, class_names=self.class_names
         )
+        # class-agnostic: every thing class counts as one, so masks are scored apart from labels
+        self.ap_any = InstanceAPEvaluator(thing_classes=THING_CLASSES[:1], min_region_size=min_region_size)
 
     def add(self, pred: ScenePrediction) -> None:
         """Add one scene's predictions (``pred.semantic`` / ``pred.instance`` over its voxels)."""
@@ -131,12 +133,19 @@ class SceneEvaluator:
         )
         masks = pred.instance_masks()
         self.ap.add_scene(pred.gt_semantic, pred.gt_instance, masks, pred.instance_labels, pred.instance_scores)
+        one = THING_CLASSES[0]
+        thing = lambda labels: np.isin(labels, THING_CLASSES)  # noqa: E731
+        self.ap_any.add_scene(np.where(thing(pred.gt_semantic), one, pred.gt_semantic), pred.gt_instance, masks,
+                              np.where(thing(pred.instance_labels), one, pred.instance_labels), pred.instance_scores)
 
     def compute(self) -> dict[str, Any]:
-        """``miou``, ``macc``, ``oacc``, ``ap``, ``ap50``, ``ap25`` (percent, None when
-        undefined), ``iou`` / ``acc`` / ``ap_per_class``: {class name: percent or None}."""
+        """``miou``, ``macc``, ``oacc``, ``ap``, ``ap50``, ``ap25``, their class-agnostic
+        ``ap_any``, ``ap50_any``, ``ap25_any`` (every thing class as one: mask quality apart
+        from labels) (percent, None when undefined), ``iou`` / ``acc`` / ``ap_per_class``:
+        {class name: percent or None}."""
         s = scores_from_confusion(self.confmat)
         a = self.ap.compute()
+        a_any = self.ap_any.compute()
         pct = lambda v: _nan_to_none(100.0 * float(v))  # noqa: E731
         return {
             "miou": pct(s["miou"]),
@@ -145,6 +154,9 @@ class SceneEvaluator:
             "ap": pct(a["ap"]),
             "ap50": pct(a["ap50"]),
             "ap25": pct(a["ap25"]),
+            "ap_any": pct(a_any["ap"]),
+            "ap50_any": pct(a_any["ap50"]),
+            "ap25_any": pct(a_any["ap25"]),
             "iou": {n: pct(v) for n, v in zip(self.class_names, s["iou"].tolist())},
             "acc": {n: pct(v) for n, v in zip(self.class_names, s["acc"].tolist())},
             "ap_per_class": {v["name"]: {k: pct(v[k]) for k in ("ap", "ap50", "ap25")}

@@ -151,6 +151,38 @@ def test_contact_gate_keeps_disjoint_objects_with_close_embeddings_apart():
     assert step.assignment.tolist() == [1, 2] and step.created.tolist() == [False, True]
 
 
+def test_adjacency_merge_joins_pieces_of_one_object_under_the_contact_gate():
+    left = [(x, y, 0) for x in range(3) for y in range(3)]
+    right = [(x + 4, y, 0) for x, y, _ in left]  # one empty column between: apart at radius 1
+    mid = [(3, y, 0) for y in range(3)]  # touches both
+    # the later frame's piece overlaps `left` and touches `right`; it covers none of `right`,
+    # so the ratio merge (rule 4) cannot join them
+    later = _grid_keys(left[:3] + mid)
+
+    def run(mean_right=(0.1, 0.0), label_right=5, **kw):
+        f = InstanceFusion(contact_radius=1, **kw)
+        f.update(*frame([(_grid_keys(left), (0.0, 0.0))]))
+        f.update(*frame([(_grid_keys(right), mean_right)], label=label_right))
+        assert len(f) == 2  # the gate kept the second piece apart
+        return f, f.update(*frame([(later, (0.0, 0.0))]))
+
+    f, step = run()
+    assert step.assignment.tolist() == [1] and step.merged == {}
+    assert len(f) == 2  # gate alone: two instances
+    f, step = run(merge_adjacent=True)
+    assert step.merged == {2: 1} and len(f) == 1
+    assert members(f, 1) == set(_grid_keys(left + mid + right))
+    size, mean = state(f)[1]
+    assert size == 21 and mean[0] == pytest.approx(9 * 0.1 / 21)  # size-weighted means
+    assert f.instances().hists[0, 5] == 21
+    # a different majority label or a distant mean embedding keeps them apart
+    for kw in (dict(label_right=7), dict(mean_right=(1.0, 0.0))):
+        f, step = run(merge_adjacent=True, **kw)
+        assert step.merged == {} and len(f) == 2, kw
+    with pytest.raises(ValueError, match="merge_adjacent needs a contact_radius"):
+        InstanceFusion(merge_adjacent=True)
+
+
 def test_two_close_current_instances_join_one_global_instance():
     f = InstanceFusion()
     f.update(*frame([(range(0, 20), (0.0, 0.0))]))

@@ -184,3 +184,27 @@ def test_ablation_writes_results_with_all_tables(tmp_path):
     assert (results.parent / "figures" / "online_curves.png").stat().st_size > 0
     assert (results.parent / "figures" / "online_timing.png").stat().st_size > 0
     assert json.loads((tmp_path / "out" / "ablation.json").read_text())["table5"]
+
+
+def test_scene_metrics_score_masks_with_and_without_their_labels():
+    from insconv.data.labels import SCANNET20_CLASSES
+    from insconv.online.pipeline import ScenePrediction
+    from insconv.online.runner import evaluate_prediction
+
+    chair, table = SCANNET20_CLASSES.index("chair"), SCANNET20_CLASSES.index("table")
+    # 40 voxels: a chair (0-19), a table (20-39); predicted: the chair's mask labelled table,
+    # the table's mask labelled table
+    gt_sem = np.array([chair] * 20 + [table] * 20)
+    gt_inst = np.array([1] * 20 + [2] * 20)
+    inst = np.array([1] * 20 + [2] * 20)
+    pred = ScenePrediction(grid=np.zeros((40, 3), np.int32), semantic=np.full(40, table), instance=inst,
+                           instance_ids=np.array([1, 2]), instance_labels=np.array([table, table]),
+                           instance_scores=np.array([0.9, 0.8]), gt_semantic=gt_sem, gt_instance=gt_inst)
+    m = evaluate_prediction(pred, min_region_size=5)
+    # class-aware: chair has no hit (AP 0); table: the 0.9 false positive ranks above the hit,
+    # precision 0.5 at recall 1 over the benchmark's step widths 0.5: AP 25
+    assert m["ap_per_class"]["chair"]["ap50"] == 0.0
+    assert m["ap_per_class"]["table"]["ap50"] == pytest.approx(25.0)
+    assert m["ap50"] == pytest.approx(12.5)
+    # class-agnostic: both masks are hits
+    assert m["ap50_any"] == pytest.approx(100.0) and m["ap_any"] == pytest.approx(100.0)
