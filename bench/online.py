@@ -26,9 +26,12 @@ import argparse
 import os
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
 
 from insconv.data.reconstruct import MeshLabeler, ReconstructionConfig
 from insconv.data.render import RoomRenderer
@@ -46,6 +49,7 @@ from insconv.online.sources import (
     incremental_from_model,
     load_artifact,
 )
+from insconv.tasks.online import CONF_DIR
 
 
 def bench_sequence(args) -> tuple:
@@ -76,8 +80,8 @@ def add_bench_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--room-type", default="living_room")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--artifact", default=None, help="exported model (insconv.incremental.load)")
-    ap.add_argument("--contact-radius", type=lambda v: None if v == "none" else int(v), default=None,
-                    help="instance fusion contact gate in voxels ('none': the paper's rule)")
+    ap.add_argument("--fusion", choices=("online", "paper"), default="online",
+                    help="instance fusion settings: those of conf/online/default.yaml, or the paper's rule")
 
 
 def bench_networks(args, method: str) -> tuple:
@@ -99,7 +103,15 @@ def build(args, voxel: float, label: str) -> OnlinePipeline:
     return OnlinePipeline(cfg, IncrementalNetwork(net, reference=plain),
                           ReconstructionConfig(voxel_size=voxel),
                           clusterer=InstanceClusterer(min_size=min_size),
-                          instance_fusion=InstanceFusion(contact_radius=args.contact_radius))
+                          instance_fusion=instance_fusion(args.fusion))
+
+
+def instance_fusion(kind: str) -> InstanceFusion:
+    """The shipped online fusion settings (``online``, from conf/online/default.yaml) or the
+    paper's rule (``paper``: no contact gate, no adjacency merge, unassigned voxels released)."""
+    if kind == "paper":
+        return InstanceFusion()
+    return instantiate(OmegaConf.load(Path(CONF_DIR) / "online" / "default.yaml").instance_fusion)
 
 
 def full_prediction(pipe: OnlinePipeline, out, order, clusters) -> ScenePrediction:
@@ -190,7 +202,7 @@ def main() -> None:
           f"{args.width}x{args.height}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
           f"theta {args.theta}, context radius {args.context_radius}, refresh every {args.refresh_every}, "
           f"{lag}full timed every {args.full_every} frames, "
-          f"fusion contact radius {args.contact_radius}")
+          f"instance fusion: {args.fusion} settings")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")
     rows = [r for v in args.voxels for r in run(args, v, seq, labeler)]
@@ -215,7 +227,8 @@ def main() -> None:
               f"joint {'met' if ok_j else 'NOT met'}")
         if "ins_metrics" in r:
             a, b = r["ins_metrics"], r["full_metrics"]
-            print(f"  final scene mIoU {a['miou']:.1f} vs full {b['miou']:.1f}; AP50 {a['ap50']:.1f} vs full {b['ap50']:.1f}")
+            print(f"  final scene mIoU {a['miou']:.1f} vs full {b['miou']:.1f}; AP50 {a['ap50']:.1f} vs full "
+                  f"{b['ap50']:.1f}; AP50 any class {a['ap50_any']:.1f} vs full {b['ap50_any']:.1f}")
 
 
 if __name__ == "__main__":

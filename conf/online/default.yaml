@@ -1,5 +1,5 @@
 # Online pipeline settings (insconv.online.pipeline). Paper values: theta 0.4, alpha 0.65,
-# a full refresh every 100 frames.
+# a full refresh every 100 frames; where our default differs the comment gives the paper's value.
 # methods: full | frustum | blocks | ins | ins_np | exact, incremental ones with '+unc' for
 # uncertainty-guided input selection. Several methods run one after another on the same data.
 methods: [ins_np+unc]
@@ -43,10 +43,10 @@ instance_fusion:
   alpha: 0.65
   overlap_norm: current
   merge_ratio: 0.5
-  release_unassigned: true
+  release_unassigned: false   # paper: true (a voxel updated outside every current instance leaves its own)
   min_instance_size: 1
-  contact_radius: null        # paper: any instance may match; k: only those owning a voxel within k voxels
-  merge_adjacent: false       # with contact_radius: merge instances within it into a target (same label, close mean)
+  contact_radius: 1           # paper: null (any instance may match); k: only those owning a voxel within k voxels
+  merge_adjacent: true        # paper: false; with contact_radius: instances within it join a target (same label, close mean)
 
 semantic_fusion:
   _target_: insconv.online.semantic_fusion.SemanticFusion

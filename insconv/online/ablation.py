@@ -37,8 +37,10 @@ TABLE7 = ("ins_np", "ins_np+unc")
 NO_CONSISTENCY = "ins_np+unc (w/o consist.)"
 LAGGED = "ins_np+unc (coarse lag)"
 PAPER_UPDATE = {"coarse_from": None}  # the paper's rows update every level every frame
+PAPER_FUSION = {"contact_radius": None, "merge_adjacent": False, "release_unassigned": True}
+"""Every row fuses instances by the paper's rule (Sec. 3.4), whatever the online default."""
 
-PipelineFactory = Callable[..., OnlinePipeline]  # (method, uncertainty, **config overrides)
+PipelineFactory = Callable[..., OnlinePipeline]  # (method, uncertainty, fusion=..., **config overrides)
 
 
 @dataclass
@@ -67,16 +69,17 @@ class AblationSpec:
 
 def _factories(spec: AblationSpec) -> dict[str, Callable[[], OnlinePipeline]]:
     """Every pipeline of the ablation, the paper's update (no coarse lag) except the
-    :data:`LAGGED` row; the Table 5 methods measure drift every frame (outside the timed stages)."""
+    :data:`LAGGED` row, all with the paper's instance fusion (:data:`PAPER_FUSION`); the Table 5
+    methods measure drift every frame (outside the timed stages)."""
     out: dict[str, Callable[[], OnlinePipeline]] = {}
     for label in (*TABLE4, *EXTRA4, "ins_np+unc"):
         method, unc = parse_method(label)
         extra = {"drift_every": 1} if label in TABLE5 else {}
-        out[label] = partial(spec.main, method, unc, **PAPER_UPDATE, **extra)
+        out[label] = partial(spec.main, method, unc, fusion=PAPER_FUSION, **PAPER_UPDATE, **extra)
     if spec.coarse_lag is not None:
-        out[LAGGED] = partial(spec.main, "ins_np", True)
+        out[LAGGED] = partial(spec.main, "ins_np", True, fusion=PAPER_FUSION)
     if spec.no_consistency is not None:
-        out[NO_CONSISTENCY] = partial(spec.no_consistency, "ins_np", True, **PAPER_UPDATE)
+        out[NO_CONSISTENCY] = partial(spec.no_consistency, "ins_np", True, fusion=PAPER_FUSION, **PAPER_UPDATE)
     return out
 
 

@@ -10,7 +10,7 @@ and ScanNet submission files. Standalone: ``python -m insconv.tasks.online [over
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -80,18 +80,19 @@ def network_factory(cfg: DictConfig) -> Callable[[str], IncrementalNetwork | Pla
 
 def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None = None
                      ) -> Callable[..., OnlinePipeline]:
-    """``(method, uncertainty, **PipelineConfig overrides) -> OnlinePipeline`` from ``cfg.online``."""
+    """``(method, uncertainty, fusion=None, **PipelineConfig overrides) -> OnlinePipeline`` from
+    ``cfg.online``; ``fusion``: InstanceFusion arguments over ``cfg.online.instance_fusion``."""
     oc = cfg.online
     make_network = make_network or network_factory(cfg)
     pipe_kw = OmegaConf.to_container(oc.pipeline, resolve=True)
 
-    def make(method: str, uncertainty: bool, **overrides: Any) -> OnlinePipeline:
+    def make(method: str, uncertainty: bool, fusion: Mapping[str, Any] | None = None, **overrides: Any) -> OnlinePipeline:
         return OnlinePipeline(
             PipelineConfig(method=method, uncertainty=uncertainty, **{**pipe_kw, **overrides}),
             make_network(method),
             reconstruction=instantiate(oc.reconstruction),
             clusterer=instantiate(oc.clustering),
-            instance_fusion=instantiate(oc.instance_fusion),
+            instance_fusion=instantiate(oc.instance_fusion, **(fusion or {})),
             semantic_fusion=instantiate(oc.semantic_fusion),
             feature_names=tuple(oc.features),
         )
@@ -208,7 +209,7 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         f"pipeline: theta {cfg.online.pipeline.theta}, context radius {cfg.online.pipeline.context_radius}, "
         f"{f'coarse levels >= {lag[0]} every {lag[1]} steps (last row of Table 7 only), ' if lag else ''}"
         f"refresh every {cfg.online.pipeline.refresh_every} frames, "
-        f"alpha {cfg.online.instance_fusion.alpha}",
+        f"instance fusion: the paper's rule (no contact gate, no adjacency merge), alpha {cfg.online.instance_fusion.alpha}",
     ]
     if ab.get("note"):
         setup.insert(0, f"**{ab.note}**")

@@ -59,7 +59,7 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
         assert m["timing"]["frames"] == 6 and m["timing"]["fps"] > 0
         assert m["skipped"] == 0
         assert [p["processed"] for p in m["curve"]] == [2, 4, 6]
-        for key in ("ap", "ap50", "ap25"):
+        for key in ("ap", "ap50", "ap25", "ap_any", "ap50_any", "ap25_any"):
             assert key in m["metrics"]
         tag = label.replace("+", "_")
         for kind in ("semantic", "instance"):
@@ -77,6 +77,7 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
 
     report = (out / "report.md").read_text()
     assert "Table 3" in report and "ins_np+unc" in report and "Skipped frames: 0" in report
+    assert "AP50 any class" in report
     assert (out / "curves.png").stat().st_size > 0 and (out / "timing.png").stat().st_size > 0
 
     # the submission files read back with the official format's readers
@@ -146,6 +147,16 @@ def test_stage_settings_of_the_config_reach_the_pipeline(tmp_path):
     assert pipe.instance_fusion.contact_radius == 1 and pipe.instance_fusion.alpha == 0.8
     assert pipe.semantic_fusion.mode == "log"
     assert pipe.clusterer.min_size == 7
+    # the ablation's rows fuse by the paper's rule whatever the configured fusion
+    from insconv.online.ablation import PAPER_FUSION, AblationSpec, _factories
+
+    paper = pipeline_factory(cfg)("ins_np", True, fusion=PAPER_FUSION).instance_fusion
+    assert paper.contact_radius is None and not paper.merge_adjacent and paper.release_unassigned
+    assert paper.alpha == 0.8  # what the ablation does not override still comes from the config
+    record = lambda *args, **kw: kw  # noqa: E731
+    spec = AblationSpec(record, [], None, tmp_path, tmp_path / "r.md", no_consistency=record, coarse_lag=(1, 4))
+    rows = _factories(spec)
+    assert len(rows) == 9 and all(make()["fusion"] == PAPER_FUSION for make in rows.values())
 
 
 def test_missing_data_root_and_bad_method_fail_clearly(tmp_path):
