@@ -17,7 +17,7 @@ from torch import Tensor
 
 from insconv.data.groups import color_feature
 from insconv.online._keys import insert, lookup
-from insconv.sparse.coords import pack_keys
+from insconv.sparse.coords import SPATIAL_BITS, pack_keys
 
 FEATURES = {"color": 3, "tsdf": 1}  # the names of insconv.data.groups.FEATURE_CHANNELS
 
@@ -164,9 +164,13 @@ class VoxelScene:
             raise ValueError(f"radius must be >= 0, got {radius}")
         if radius == 0 or rows.numel() == 0:
             return torch.unique(rows)
-        r = torch.arange(-radius, radius + 1, dtype=torch.int32)
-        offsets = torch.cat([torch.zeros(r.numel() ** 3, 1, dtype=torch.int32), torch.cartesian_prod(r, r, r)], 1)
-        found = self.rows_of(pack_keys(self.coords(rows)[:, None, :] + offsets[None]).view(-1))
+        # the ball is a box: dilate the keys one axis at a time (key arithmetic, 3 (2r + 1)
+        # candidates per voxel of each pass instead of (2r + 1)^3), then keep the scene's voxels
+        steps = torch.arange(-radius, radius + 1, dtype=torch.int64)
+        keys = self.keys(rows)
+        for shift in (0, SPATIAL_BITS, 2 * SPATIAL_BITS):
+            keys = torch.unique((keys[:, None] + (steps << shift)[None, :]).view(-1))
+        found = self.rows_of(keys)
         return torch.unique(torch.cat([rows, found[found >= 0]]))
 
     def rows_of_coords(self, coords: Tensor) -> Tensor:

@@ -328,3 +328,14 @@ def test_voxel_scene_neighbourhood_is_the_chebyshev_ball_within_the_scene():
     assert s.neighbourhood(torch.zeros(0, dtype=torch.int64), 2).numel() == 0
     with pytest.raises(ValueError, match="radius"):
         s.neighbourhood(one, -1)
+    # against brute force on a random scene with negative coordinates
+    rng = np.random.default_rng(0)
+    g = np.unique(rng.integers(-6, 6, size=(300, 3)).astype(np.int32), axis=0)
+    r = VoxelScene(0.05)
+    n = len(g)
+    r.apply(g, np.zeros((n, 3), np.uint8), np.zeros(n, np.float32), np.zeros(n, np.int64), np.zeros(n, np.int64))
+    rows = torch.from_numpy(rng.choice(n, 12, replace=False))
+    grid = r.grid.astype(np.int64)
+    for radius in (1, 2, 3):
+        dist = np.abs(grid[:, None, :] - grid[rows.numpy()][None, :, :]).max(axis=2).min(axis=1)
+        assert r.neighbourhood(rows, radius).tolist() == np.flatnonzero(dist <= radius).tolist()
