@@ -25,6 +25,9 @@ object apart when a piece first appears beside, not over, its instance; with it,
 instance near (within ``contact_radius`` of) a current instance is merged into that instance's
 target when both carry the same majority label and ``exp(-||u_g - u_t||^2) > alpha``: the
 spatial + embedding + label rule of the per-frame clustering, applied between instances.
+The class defaults are the paper's rule; the shipped online config (conf/online/default.yaml)
+turns on the gate (radius 1), the adjacency merge and ``release_unassigned=False``
+(docs/ONLINE.md gives the measurements).
 Voxel keys are those of :func:`insconv.sparse.coords.pack_keys` (neighbours by key arithmetic).
 
 Rules of one :meth:`InstanceFusion.update`, in order:
