@@ -40,7 +40,7 @@ from insconv.data.scene import InMemorySequence
 from insconv.data.trajectory import generate_trajectory
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
-from insconv.online.instance_fusion import InstanceFusion
+from insconv.online.instance_fusion import PAPER_FUSION, InstanceFusion
 from insconv.online.pipeline import STAGES, OnlinePipeline, PipelineConfig, ScenePrediction
 from insconv.online.runner import evaluate_prediction, parse_method
 from insconv.online.sources import (
@@ -109,9 +109,8 @@ def build(args, voxel: float, label: str) -> OnlinePipeline:
 def instance_fusion(kind: str) -> InstanceFusion:
     """The shipped online fusion settings (``online``, from conf/online/default.yaml) or the
     paper's rule (``paper``: no contact gate, no adjacency merge, unassigned voxels released)."""
-    if kind == "paper":
-        return InstanceFusion()
-    return instantiate(OmegaConf.load(Path(CONF_DIR) / "online" / "default.yaml").instance_fusion)
+    conf = OmegaConf.load(Path(CONF_DIR) / "online" / "default.yaml").instance_fusion
+    return instantiate(conf, **(PAPER_FUSION if kind == "paper" else {}))
 
 
 def full_prediction(pipe: OnlinePipeline, out, order, clusters) -> ScenePrediction:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from insconv.online.instance_fusion import PAPER_FUSION
 from insconv.online.pipeline import OnlinePipeline
 from insconv.online.report import md_table, plot_curves, plot_timing_bars, write_json
 from insconv.online.runner import MethodRun, RunSettings, SequenceInput, parse_method, run_methods
@@ -37,8 +38,6 @@ TABLE7 = ("ins_np", "ins_np+unc")
 NO_CONSISTENCY = "ins_np+unc (w/o consist.)"
 LAGGED = "ins_np+unc (coarse lag)"
 PAPER_UPDATE = {"coarse_from": None}  # the paper's rows update every level every frame
-PAPER_FUSION = {"contact_radius": None, "merge_adjacent": False, "release_unassigned": True}
-"""Every row fuses instances by the paper's rule (Sec. 3.4), whatever the online default."""
 
 PipelineFactory = Callable[..., OnlinePipeline]  # (method, uncertainty, fusion=..., **config overrides)
 
@@ -69,7 +68,7 @@ class AblationSpec:
 
 def _factories(spec: AblationSpec) -> dict[str, Callable[[], OnlinePipeline]]:
     """Every pipeline of the ablation, the paper's update (no coarse lag) except the
-    :data:`LAGGED` row, all with the paper's instance fusion (:data:`PAPER_FUSION`); the Table 5
+    :data:`LAGGED` row, all with the paper's instance fusion (``PAPER_FUSION``); the Table 5
     methods measure drift every frame (outside the timed stages)."""
     out: dict[str, Callable[[], OnlinePipeline]] = {}
     for label in (*TABLE4, *EXTRA4, "ins_np+unc"):

@@ -68,6 +68,9 @@ from insconv.online._keys import as_tensor, check_keys, insert, lookup, query_ke
 from insconv.sparse.coords import SPATIAL_BITS
 
 IGNORE_LABEL = -100
+PAPER_FUSION = {"contact_radius": None, "merge_adjacent": False, "release_unassigned": True}
+"""Arguments that make :class:`InstanceFusion` follow the paper's rule (its class defaults),
+whatever a configuration sets."""
 
 
 @dataclass(frozen=True)

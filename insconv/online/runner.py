@@ -133,10 +133,9 @@ class SceneEvaluator:
         )
         masks = pred.instance_masks()
         self.ap.add_scene(pred.gt_semantic, pred.gt_instance, masks, pred.instance_labels, pred.instance_scores)
-        one = THING_CLASSES[0]
-        thing = lambda labels: np.isin(labels, THING_CLASSES)  # noqa: E731
-        self.ap_any.add_scene(np.where(thing(pred.gt_semantic), one, pred.gt_semantic), pred.gt_instance, masks,
-                              np.where(thing(pred.instance_labels), one, pred.instance_labels), pred.instance_scores)
+        gt_any, pred_any = (np.where(np.isin(lab, THING_CLASSES), THING_CLASSES[0], lab)
+                            for lab in (pred.gt_semantic, pred.instance_labels))
+        self.ap_any.add_scene(gt_any, pred.gt_instance, masks, pred_any, pred.instance_scores)
 
     def compute(self) -> dict[str, Any]:
         """``miou``, ``macc``, ``oacc``, ``ap``, ``ap50``, ``ap25``, their class-agnostic
