@@ -10,6 +10,8 @@
   trained without the consistency term.
 - Table 7 (uncertainty-guided selection): ``ins_np`` vs ``ins_np+unc``: accuracy, network
   time per frame on this machine's device, input points per frame.
+- Beyond the paper: ``ins_np+unc`` as configured (coarse lag and instance fusion of
+  ``conf/online``, what ``eval.py`` runs by default) against the paper's update and fusion.
 
 Plus a plot of mIoU / AP50 against frames integrated per method and stage-timing bars.
 """
@@ -37,6 +39,7 @@ TABLE5 = ("ins", "ins_np")
 TABLE7 = ("ins_np", "ins_np+unc")
 NO_CONSISTENCY = "ins_np+unc (w/o consist.)"
 LAGGED = "ins_np+unc (coarse lag)"
+DEFAULTS = "ins_np+unc (online defaults)"
 PAPER_UPDATE = {"coarse_from": None}  # the paper's rows update every level every frame
 
 PipelineFactory = Callable[..., OnlinePipeline]  # (method, uncertainty, fusion=..., **config overrides)
@@ -67,9 +70,10 @@ class AblationSpec:
 
 
 def _factories(spec: AblationSpec) -> dict[str, Callable[[], OnlinePipeline]]:
-    """Every pipeline of the ablation, the paper's update (no coarse lag) except the
-    :data:`LAGGED` row, all with the paper's instance fusion (``PAPER_FUSION``); the Table 5
-    methods measure drift every frame (outside the timed stages)."""
+    """Every pipeline of the ablation: the paper's update (no coarse lag) except the
+    :data:`LAGGED` row, the paper's instance fusion (``PAPER_FUSION``) except the
+    :data:`DEFAULTS` row (the configured pipeline); the Table 5 methods measure drift every
+    frame (outside the timed stages)."""
     out: dict[str, Callable[[], OnlinePipeline]] = {}
     for label in (*TABLE4, *EXTRA4, "ins_np+unc"):
         method, unc = parse_method(label)
@@ -77,6 +81,7 @@ def _factories(spec: AblationSpec) -> dict[str, Callable[[], OnlinePipeline]]:
         out[label] = partial(spec.main, method, unc, fusion=PAPER_FUSION, **PAPER_UPDATE, **extra)
     if spec.coarse_lag is not None:
         out[LAGGED] = partial(spec.main, "ins_np", True, fusion=PAPER_FUSION)
+    out[DEFAULTS] = partial(spec.main, "ins_np", True)
     if spec.no_consistency is not None:
         out[NO_CONSISTENCY] = partial(spec.no_consistency, "ins_np", True, fusion=PAPER_FUSION, **PAPER_UPDATE)
     return out
@@ -106,7 +111,7 @@ def table5_rows(runs: Mapping[str, MethodRun]) -> list[list[Any]]:
 
 def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     """Run every ablation, write ``spec.results_md`` and ``spec.out_dir/ablation.json``."""
-    labels = [*TABLE4, *EXTRA4, "ins_np+unc", *([LAGGED] if spec.coarse_lag is not None else [])]
+    labels = [*TABLE4, *EXTRA4, "ins_np+unc", *([LAGGED] if spec.coarse_lag is not None else []), DEFAULTS]
     main = run_methods(_factories(spec), spec.sequences, spec.settings)
     nocons = main.pop(NO_CONSISTENCY, None)
 
@@ -176,6 +181,19 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     md.append(md_table(["method", "mIoU", "AP50", f"network ms / frame ({spec.device})", "#pts / frame"], rows7))
     md.append("\nThe paper's rows update every UNet level every frame; the coarse lag (our default, not "
               "in the paper, docs/ONLINE.md) is the last row when configured.\n")
+
+    md.append("\n## Beyond the paper: the online defaults\n")
+    rows8 = [["paper: every level every frame, paper's fusion", "ins_np+unc"]]
+    if spec.coarse_lag is not None:
+        rows8.append(["+ coarse lag", LAGGED])
+    rows8.append(["as configured (conf/online: coarse lag, instance fusion)", DEFAULTS])
+    rows8.append(["full forward every frame (full)", "full"])
+    md.append(md_table(["ins_np+unc", "mIoU", "AP50", "AP50 any class", "AP", f"network ms / frame ({spec.device})"],
+                       [[name, main[k].metrics.get("miou"), main[k].metrics.get("ap50"), main[k].metrics.get("ap50_any"),
+                         main[k].metrics.get("ap"), main[k].timing.get("network_ms")] for name, k in rows8]))  # fmt: skip
+    md.append("\nWhat `eval.py` runs by default against the paper's rows (docs/ONLINE.md: coarse lag, contact "
+              "gate and adjacency merge of the instance fusion); AP50 any class scores the instance masks "
+              "with every thing class counted as one.\n")
 
     md.append("\n## Accuracy vs frames integrated\n")
     md.append(f"![curves]({curve_png.relative_to(md_path.parent).as_posix()})\n")

@@ -207,9 +207,10 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "
         f"Table 6 model: {nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
         f"pipeline: theta {cfg.online.pipeline.theta}, context radius {cfg.online.pipeline.context_radius}, "
-        f"{f'coarse levels >= {lag[0]} every {lag[1]} steps (last row of Table 7 only), ' if lag else ''}"
+        f"{f'coarse levels >= {lag[0]} every {lag[1]} steps (the coarse-lag and online-defaults rows only), ' if lag else ''}"
         f"refresh every {cfg.online.pipeline.refresh_every} frames, "
-        f"instance fusion: the paper's rule (no contact gate, no adjacency merge), alpha {cfg.online.instance_fusion.alpha}",
+        f"instance fusion: the paper's rule (no contact gate, no adjacency merge), alpha {cfg.online.instance_fusion.alpha}, "
+        f"except the online-defaults row: {_fusion_text(cfg.online.instance_fusion)}",
     ]
     if ab.get("note"):
         setup.insert(0, f"**{ab.note}**")
@@ -218,6 +219,15 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
                         Path(ab.results), no_consistency=no_cons, setup=setup, device=str(cfg.get("device") or "cpu"),
                         coarse_lag=lag)
     return run_ablation(spec)
+
+
+def _fusion_text(fusion: DictConfig) -> str:
+    """The configured instance fusion's departures from the paper's rule, in words."""
+    gate = fusion.get("contact_radius")
+    return (f"contact gate {'off' if gate is None else f'{gate} voxel(s)'}, "
+            f"adjacency merge {'on' if fusion.get('merge_adjacent') else 'off'}, "
+            f"re-observed voxels outside every instance {'released' if fusion.get('release_unassigned', True) else 'keep their instance'}, "
+            f"alpha {fusion.alpha}")
 
 
 def _coarse_lag(pipe: DictConfig) -> tuple[int, int] | None:

@@ -148,7 +148,7 @@ def test_stage_settings_of_the_config_reach_the_pipeline(tmp_path):
     assert pipe.semantic_fusion.mode == "log"
     assert pipe.clusterer.min_size == 7
     # the ablation's rows fuse by the paper's rule whatever the configured fusion
-    from insconv.online.ablation import PAPER_FUSION, AblationSpec, _factories
+    from insconv.online.ablation import DEFAULTS, PAPER_FUSION, AblationSpec, _factories
 
     paper = pipeline_factory(cfg)("ins_np", True, fusion=PAPER_FUSION).instance_fusion
     assert paper.contact_radius is None and not paper.merge_adjacent and paper.release_unassigned
@@ -156,7 +156,9 @@ def test_stage_settings_of_the_config_reach_the_pipeline(tmp_path):
     record = lambda *args, **kw: kw  # noqa: E731
     spec = AblationSpec(record, [], None, tmp_path, tmp_path / "r.md", no_consistency=record, coarse_lag=(1, 4))
     rows = _factories(spec)
-    assert len(rows) == 9 and all(make()["fusion"] == PAPER_FUSION for make in rows.values())
+    assert len(rows) == 10
+    assert all(make()["fusion"] == PAPER_FUSION for label, make in rows.items() if label != DEFAULTS)
+    assert rows[DEFAULTS]() == {}  # the configured pipeline: its fusion, its coarse lag
 
 
 def test_missing_data_root_and_bad_method_fail_clearly(tmp_path):
@@ -181,15 +183,16 @@ def test_ablation_writes_results_with_all_tables(tmp_path):
     summary = run(cfg)
     # the paper's rows without the coarse lag, the configured default (1 / 4) once more
     assert set(summary["main"]) == {"frustum", "ins", "ins_np", "exact", "full", "blocks", "ins_np+unc",
-                                    "ins_np+unc (coarse lag)"}
+                                    "ins_np+unc (coarse lag)", "ins_np+unc (online defaults)"}
     assert "coarse lag (levels >= 1 every 4 steps)" in results.read_text()
+    assert "except the online-defaults row: contact gate 1 voxel(s), adjacency merge on" in results.read_text()
     assert summary["no_consistency"]["method"] == "ins_np+unc (w/o consist.)"
     assert summary["no_consistency"]["timing"]["frames"] == 5
     # Table 5: one error measurement per frame after the first, for ins and ins_np
     assert [r[0] for r in summary["table5"]] == ["w/o neighbor prop. (ins)", "ours (ins_np)"]
     assert all(r[5] == 4 for r in summary["table5"])
     text = results.read_text()
-    for heading in ("Table 4", "Table 5", "Table 6", "Table 7", "Accuracy vs frames integrated"):
+    for heading in ("Table 4", "Table 5", "Table 6", "Table 7", "Beyond the paper", "Accuracy vs frames integrated"):
         assert heading in text
     assert "Not run" not in text
     assert (results.parent / "figures" / "online_curves.png").stat().st_size > 0
