@@ -1,9 +1,9 @@
 """Sorted int64 key tables shared by the fusion states (private helper).
 
 A table is a strictly increasing int64 tensor ``[M]`` of voxel keys (see
-:func:`insconv.sparse.coords.pack_keys`); per-key values live in parallel tensors that the
-owner reorders with the index maps returned here. Lookups are ``searchsorted``; inserts are
-an O(M + K log M) merge, so a frame costs time linear in the table, never a re-sort.
+:func:`insconv.sparse.coords.pack_keys`). Lookups are ``searchsorted``; :func:`insert` is an
+O(M + K log M) merge. :class:`KeyRows` maps keys to rows in insertion order, so per-voxel
+values can live in append-only buffers that are never copied on insert.
 """
 
 from __future__ import annotations
@@ -79,3 +79,74 @@ def insert(table: Tensor, new_keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     new_pos = torch.empty(k, dtype=torch.int64, device=table.device)
     new_pos[order] = slot_sorted
     return merged, old_pos, new_pos
+
+
+class KeyRows:
+    """Voxel keys -> dense rows ``0..n-1`` in insertion order.
+
+    Two sorted tables: the main one and one of recently added keys, merged into the main one
+    when it holds more than ``1 / MERGE_FRACTION`` of it (at least :attr:`MIN_RECENT` keys).
+    A frame adding ``K`` keys costs O(K log M) plus the amortised merges (O(MERGE_FRACTION)
+    per key), not O(M): values indexed by row never move.
+    """
+
+    MERGE_FRACTION = 8
+    MIN_RECENT = 4096
+
+    def __init__(self) -> None:
+        empty = torch.zeros(0, dtype=torch.int64)
+        self._main = (empty, empty)  # (sorted keys, their rows)
+        self._recent = (empty, empty)
+        self.n = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def find(self, keys: Tensor) -> Tensor:
+        """Row of each key ``[N]`` (int64), -1 where absent."""
+        rows = torch.full(keys.shape, -1, dtype=torch.int64)
+        for table, table_rows in (self._main, self._recent):
+            pos, found = lookup(table, keys)
+            if table.numel():
+                rows = torch.where(found, table_rows[pos], rows)
+        return rows
+
+    def add(self, keys: Tensor) -> Tensor:
+        """Append unique keys ``[K]`` that are absent; returns their rows ``n..n+K-1``."""
+        rows = torch.arange(self.n, self.n + keys.numel(), dtype=torch.int64)
+        if keys.numel() == 0:
+            return rows
+        self.n += keys.numel()
+        self._recent = _merge(self._recent, (keys, rows))
+        if self._recent[0].numel() > max(self.MIN_RECENT, self._main[0].numel() // self.MERGE_FRACTION):
+            self._main = _merge(self._main, self._recent)
+            self._recent = (self._recent[0][:0], self._recent[1][:0])
+        return rows
+
+    def sorted(self) -> tuple[Tensor, Tensor]:
+        """Every key, sorted ``[n]``, and its row ``[n]``."""
+        return _merge(self._main, self._recent)
+
+    def keep(self, keep_rows: Tensor) -> Tensor:
+        """Keep the rows where ``keep_rows [n]`` (bool) holds, renumbered in order; returns
+        the kept old rows ``[n']`` (index values with it)."""
+        keys, rows = self.sorted()
+        kept = torch.nonzero(keep_rows).squeeze(1)
+        new_row = torch.full((self.n,), -1, dtype=torch.int64)
+        new_row[kept] = torch.arange(kept.numel(), dtype=torch.int64)
+        sel = keep_rows[rows]
+        self._main = (keys[sel], new_row[rows[sel]])
+        self._recent = (keys[:0], rows[:0])
+        self.n = kept.numel()
+        return kept
+
+
+def _merge(a: tuple[Tensor, Tensor], b: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    """Union of two sorted ``(keys, rows)`` tables with disjoint keys (``b``'s keys in any order)."""
+    if b[0].numel() == 0:
+        return a
+    merged, old_pos, new_pos = insert(a[0], b[0])
+    rows = torch.empty(merged.numel(), dtype=torch.int64)
+    rows[old_pos] = a[1]
+    rows[new_pos] = b[1]
+    return merged, rows

@@ -64,7 +64,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from insconv.online._keys import as_tensor, check_keys, insert, lookup, query_keys
+from insconv.incremental.growth import GrowBuffer
+from insconv.online._keys import KeyRows, as_tensor, check_keys, query_keys
 from insconv.sparse.coords import SPATIAL_BITS
 
 IGNORE_LABEL = -100
@@ -165,9 +166,9 @@ class InstanceFusion:
         """Forget every instance and voxel."""
         self._dim: int | None = None
         self._next_id = 1
-        self._keys = torch.zeros(0, dtype=torch.int64)
-        self._owner = torch.zeros(0, dtype=torch.int64)
-        self._label = torch.zeros(0, dtype=torch.int64)
+        self._rows = KeyRows()  # every voxel ever owned, in insertion order; owner 0 = none now
+        self._owner = GrowBuffer((), torch.int64, "cpu")
+        self._label = GrowBuffer((), torch.int64, "cpu")
         self._alloc(1)
 
     def _alloc(self, cap: int) -> None:
@@ -192,16 +193,14 @@ class InstanceFusion:
     @property
     def num_voxels(self) -> int:
         """Number of voxels owned by some instance."""
-        return int(self._keys.numel())
+        return int((self._owner.data > 0).sum())
 
     # ---------------------------------------------------------------- queries
     def instance_of(self, keys) -> Tensor:
         """Global id (int64 ``[N]``, 0 = none) owning each voxel key ``[N]``."""
         k = query_keys(keys)
-        pos, found = lookup(self._keys, k)
-        if self._keys.numel() == 0:
-            return torch.zeros_like(k)
-        return torch.where(found, self._owner[pos], torch.zeros_like(k))
+        pos = self._rows.find(k)
+        return torch.where(pos >= 0, self._owner.data[pos.clamp(min=0)], 0) if len(self._rows) else torch.zeros_like(k)
 
     def _majority(self) -> Tensor:
         """Majority label per slot ``[cap]`` (lowest class on ties, -100 without labels)."""
@@ -222,7 +221,10 @@ class InstanceFusion:
 
     def voxels(self) -> tuple[Tensor, Tensor]:
         """All owned voxels: ``(keys [M] sorted, global ids [M])``."""
-        return self._keys.clone(), self._owner.clone()
+        keys, rows = self._rows.sorted()
+        owner = self._owner.data[rows]
+        owned = owner > 0
+        return keys[owned], owner[owned]
 
     def force_majority_labels(self, keys, labels) -> Tensor:
         """Per-voxel labels ``[N]``: the owning instance's majority label where the voxel is
@@ -287,9 +289,11 @@ class InstanceFusion:
         member = ids > 0
         near = (keys[member][:, None] + delta[None, :]).view(-1)
         j = (ids[member] - 1).repeat_interleave(delta.numel())
-        pos, found = lookup(self._keys, near)
+        rows = self._rows.find(near)
+        found = rows >= 0
         out = torch.zeros(cap, kk, dtype=torch.bool)
-        out[self._owner[pos[found]], j[found]] = True
+        out[self._owner.data[rows[found]], j[found]] = True
+        out[0] = False  # voxels owned by no instance
         return out
 
     def _absorb(self, g: int, t: int) -> None:
@@ -344,18 +348,16 @@ class InstanceFusion:
         cap = self._size.numel()
 
         # voxels' previous owners and labels
-        pos, found = lookup(self._keys, keys)
-        if self._keys.numel():
-            old_owner = torch.where(found, self._owner[pos], 0)
-            old_label = torch.where(found, self._label[pos], IGNORE_LABEL)
-        else:
-            old_owner = torch.zeros_like(keys)
-            old_label = torch.full_like(keys, IGNORE_LABEL)
+        pos = self._rows.find(keys)
+        found = pos >= 0
+        old_owner = torch.where(found, self._owner.data[pos.clamp(min=0)], 0) if len(self._rows) else torch.zeros_like(keys)
+        old_label = torch.where(old_owner > 0, self._label.data[pos.clamp(min=0)], IGNORE_LABEL) if len(self._rows) \
+            else torch.full_like(keys, IGNORE_LABEL)
         n_j = torch.bincount(ids, minlength=kk + 1)[1:]
         size_before = self._size.clone()
 
         contact = None
-        if self.contact_radius is not None and kk and self._keys.numel():
+        if self.contact_radius is not None and kk and len(self._rows):
             contact = self._contact(keys, ids, kk, cap)  # [cap, K], owners before the frame
 
         # 1. matching
@@ -473,25 +475,16 @@ class InstanceFusion:
             remap[small] = 0
             remapped = True
 
-        # write the voxel table
-        owner, label = self._owner.clone(), self._label.clone()
-        if self._keys.numel():
-            owner[pos[found]] = new_owner[found]
-            label[pos[found]] = lab[found]
+        # write the voxel table (voxels left without an owner stay in it with owner 0)
+        self._owner.data[pos[found]] = new_owner[found]
+        self._label.data[pos[found]] = lab[found]
         ins = ~found & (new_owner > 0)
-        table, old_pos, new_pos = insert(self._keys, keys[ins])
-        if new_pos.numel():
-            o2 = torch.empty(table.numel(), dtype=torch.int64)
-            l2 = torch.empty(table.numel(), dtype=torch.int64)
-            o2[old_pos], l2[old_pos] = owner, label
-            o2[new_pos], l2[new_pos] = new_owner[ins], lab[ins]
-            owner, label = o2, l2
+        if bool(ins.any()):
+            self._rows.add(keys[ins])
+            self._owner.append(new_owner[ins])
+            self._label.append(lab[ins])
         if remapped:
-            owner = remap[owner]
-        keep = owner > 0
-        if not bool(keep.all()):
-            table, owner, label = table[keep], owner[keep], label[keep]
-        self._keys, self._owner, self._label = table, owner, label
+            self._owner.data[:] = remap[self._owner.data]
 
         assignment = tgt[1:].clone()
         if removed and kk:

@@ -18,7 +18,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from insconv.online._keys import as_tensor, check_keys, insert, lookup, query_keys
+from insconv.incremental.growth import GrowBuffer
+from insconv.online._keys import KeyRows, as_tensor, check_keys, query_keys
 
 IGNORE_LABEL = -100
 MODES = ("average", "log", "latest")
@@ -57,16 +58,16 @@ class SemanticFusion:
 
     def reset(self) -> None:
         """Forget every voxel."""
-        self._keys = torch.zeros(0, dtype=torch.int64)
-        self._state = torch.zeros(0, self.num_classes, dtype=torch.float32)
-        self._weight = torch.zeros(0, dtype=torch.float32)
+        self._rows = KeyRows()  # per-voxel state in insertion order
+        self._state = GrowBuffer((self.num_classes,), torch.float32, "cpu")
+        self._weight = GrowBuffer((), torch.float32, "cpu")
 
     def __len__(self) -> int:
-        return int(self._keys.numel())
+        return len(self._rows)
 
     def keys(self) -> Tensor:
         """Sorted int64 keys ``[M]`` of every fused voxel."""
-        return self._keys.clone()
+        return self._rows.sorted()[0].clone()
 
     def update(self, keys, probs, weights=None) -> None:
         """Fuse observations ``probs [N, C]`` (rows: probabilities) for unique ``keys [N]``.
@@ -97,19 +98,14 @@ class SemanticFusion:
         if n == 0:
             return
 
-        pos, found = lookup(self._keys, k)
-        new = ~found
+        pos = self._rows.find(k)
+        new = pos < 0
         if new.any():
-            table, old_pos, new_pos = insert(self._keys, k[new])
-            state = torch.zeros(table.numel(), self.num_classes, dtype=torch.float32)
-            weight = torch.zeros(table.numel(), dtype=torch.float32)
-            state[old_pos], weight[old_pos] = self._state, self._weight
-            self._keys, self._state, self._weight = table, state, weight
-            pos = pos.clone()
-            pos[new] = new_pos
-            pos[found] = old_pos[pos[found]]
+            pos[new] = self._rows.add(k[new])
+            self._state.resize(len(self._rows))
+            self._weight.resize(len(self._rows))
 
-        old_s, old_w = self._state[pos], self._weight[pos]
+        old_s, old_w = self._state.data[pos], self._weight.data[pos]
         total = old_w + w
         if self.mode == "average":
             s = (old_w.unsqueeze(1) * old_s + w.unsqueeze(1) * p) / total.unsqueeze(1)
@@ -123,19 +119,20 @@ class SemanticFusion:
             if self.mode == "log":
                 s = s * (capped / total).unsqueeze(1)
             total = capped
-        self._state[pos] = s
-        self._weight[pos] = total
+        self._state.data[pos] = s
+        self._weight.data[pos] = total
 
     def probs(self, keys) -> Tensor:
         """Fused probabilities ``[N, C]`` (rows of zeros for unknown keys)."""
         k = query_keys(keys)
-        pos, found = lookup(self._keys, k)
+        pos = self._rows.find(k)
+        found = pos >= 0
         out = torch.zeros(k.numel(), self.num_classes, dtype=torch.float32)
         if not bool(found.any()):
             return out
-        s = self._state[pos[found]]
+        s = self._state.data[pos[found]]
         if self.mode == "log":
-            s = torch.softmax(s / self._weight[pos[found]].unsqueeze(1), dim=1)
+            s = torch.softmax(s / self._weight.data[pos[found]].unsqueeze(1), dim=1)
         else:
             s = s / s.sum(dim=1, keepdim=True).clamp(min=1e-12)
         out[found] = s
@@ -144,17 +141,19 @@ class SemanticFusion:
     def labels(self, keys) -> Tensor:
         """Fused label per key ``[N]`` int64 (argmax, lowest class on ties; -100 if unknown)."""
         k = query_keys(keys)
-        pos, found = lookup(self._keys, k)
+        pos = self._rows.find(k)
+        found = pos >= 0
         out = torch.full((k.numel(),), IGNORE_LABEL, dtype=torch.int64)
         if bool(found.any()):
-            out[found] = self._state[pos[found]].argmax(dim=1)
+            out[found] = self._state.data[pos[found]].argmax(dim=1)
         return out
 
     def weights(self, keys) -> Tensor:
         """Accumulated weight per key ``[N]`` float32 (0 for unknown keys)."""
         k = query_keys(keys)
-        pos, found = lookup(self._keys, k)
+        pos = self._rows.find(k)
+        found = pos >= 0
         out = torch.zeros(k.numel(), dtype=torch.float32)
         if bool(found.any()):
-            out[found] = self._weight[pos[found]]
+            out[found] = self._weight.data[pos[found]]
         return out

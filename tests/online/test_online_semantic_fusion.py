@@ -130,3 +130,49 @@ def test_bad_constructor_raises():
     for kwargs in (dict(mode="max"), dict(num_classes=0), dict(max_weight=0.0), dict(eps=1.0)):
         with pytest.raises(ValueError):
             SemanticFusion(**kwargs)
+
+
+def test_key_rows_match_a_dictionary_across_merges():
+    from insconv.online._keys import KeyRows
+
+    rows = KeyRows()
+    rows.MIN_RECENT = 16  # merge often
+    truth: dict[int, int] = {}
+    g = torch.Generator().manual_seed(3)
+    pool = torch.randperm(100_000, generator=g)[:3000].to(torch.int64) * 7 - 50_000  # negative keys too
+    start = 0
+    for size in (1, 5, 40, 0, 300, 17, 900, 2, 1000, 735):
+        new = pool[start:start + size]
+        start += size
+        got = rows.add(new)
+        assert got.tolist() == list(range(len(truth), len(truth) + size))
+        truth.update(zip(new.tolist(), got.tolist()))
+        query = torch.cat([pool[: start + 50], torch.tensor([123456789])])
+        assert rows.find(query).tolist() == [truth.get(k, -1) for k in query.tolist()]
+    assert len(rows) == len(truth) == 3000
+    keys, r = rows.sorted()
+    assert keys.tolist() == sorted(truth) and r.tolist() == [truth[k] for k in sorted(truth)]
+    # keep: rows renumbered in order, the dropped keys absent
+    keep = torch.arange(3000) % 3 != 0
+    kept = rows.keep(keep)
+    assert kept.tolist() == [i for i in range(3000) if i % 3]
+    renum = {old: new for new, old in enumerate(kept.tolist())}
+    assert rows.find(pool).tolist() == [renum.get(truth[k], -1) for k in pool.tolist()]
+    assert len(rows) == 2000
+
+
+def test_semantic_fusion_state_survives_many_inserts():
+    # values are indexed by insertion row: fusing again after many inserts (and table merges)
+    # must still average each voxel's own observations
+    sf = SemanticFusion(num_classes=3)
+    g = torch.Generator().manual_seed(0)
+    keys = torch.randperm(50_000, generator=g)[:6000].to(torch.int64)
+    onehot = torch.eye(3)
+    for i in range(6):
+        part = keys[i * 1000:(i + 1) * 1000]
+        sf.update(part, onehot[(part % 3)])
+    sf.update(keys, onehot[(keys + 1) % 3])  # a second, different observation for every voxel
+    p = sf.probs(keys)
+    assert torch.allclose(p[torch.arange(6000), keys % 3], torch.full((6000,), 0.5))
+    assert torch.allclose(p[torch.arange(6000), (keys + 1) % 3], torch.full((6000,), 0.5))
+    assert sf.keys().tolist() == sorted(keys.tolist()) and len(sf) == 6000
