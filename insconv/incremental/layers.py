@@ -106,6 +106,11 @@ class StepContext:
         sub._memo, sub._ins_sets = {}, {}
         return sub
 
+    @property
+    def max_pairs(self) -> int:
+        """Pair limit of the one-GEMM-per-offset conv path in this pass (:func:`table_conv`)."""
+        return FULL_PASS_MAX_PAIRS if self.from_empty else PAIR_CONV_MAX_PAIRS
+
     def _new_rows(self, level: int, rows: Tensor) -> tuple[Tensor, Tensor] | None:
         """Positions ``[R_new]`` in the sorted ``rows`` of the rows that are new in this step
         and their mask ``[R, 1]`` (None: no new row; memoised per step; not ``from_empty``)."""
@@ -150,7 +155,10 @@ class StepContext:
 
     def commit(self, op: StoredOp, msg: Msg) -> None:
         if self.from_empty:
-            op.cache.data[msg.rows] = msg.delta.to(op.cache.dtype)
+            if msg.rows.numel() == op.cache.n:  # sorted unique rows of 0..n-1, all n of them
+                op.cache.data.copy_(msg.delta)
+            else:
+                op.cache.data[msg.rows] = msg.delta.to(op.cache.dtype)
         else:
             self.pending.append((op, msg))
 
@@ -329,7 +337,13 @@ FEW_ROWS = 8
 handful of rows ``x @ W`` costs 1.2-2.5x ``F.linear(x, W^T)`` on CPU (one-off, M = 1-6,
 C = 96-192, weights not in cache); deep levels' residual sets are that small."""
 PAIR_CONV_MAX_PAIRS = 1 << 17
-"""Pairs up to which a conv gathers all its pairs at once (larger: the engine's chunked plans)."""
+"""Pairs up to which a conv on a residual set gathers all its pairs at once (larger: the
+engine's chunked plans)."""
+FULL_PASS_MAX_PAIRS = 1 << 12
+"""The same limit in a pass from an empty state (reset / refresh): there every site is an
+output and the engine's neighbour-pattern groups (GEMMs over several offsets at once) beat one
+GEMM per offset (one-off A/B, m32 on the 144 k-voxel 2 cm bench scene: reset 5.0-5.7 s with
+the residual-set limit, 3.7-4.7 s with this one, a plain full forward 3.7-4.1 s)."""
 
 
 class ConvWeight:
@@ -363,14 +377,15 @@ class ConvWeight:
 
 
 def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], identity: int | None = None,
-               cache: dict | None = None) -> Tensor:
+               cache: dict | None = None, max_pairs: int = PAIR_CONV_MAX_PAIRS) -> Tensor:
     """``out[o] = sum_t sum_k z[t[o, k]] @ W_k`` over position tables ``t [n_out, K]`` into
     ``z [N, C_in]`` (-1 = no input); weight ``[K, C_in, C_out]`` (or its :class:`ConvWeight`).
 
     Three paths by size: a dense gather ``[n_out, K * C_in]`` and one matmul while the absent
     pairs cost at most :data:`DENSE_WASTE_LIMIT` multiply-adds and the absent offsets'
     weights at most :data:`ABSENT_WEIGHT_LIMIT` per GEMM saved; up to
-    :data:`PAIR_CONV_MAX_PAIRS` pairs one gather of the pairs, one GEMM per non-empty offset
+    ``max_pairs`` pairs (:data:`PAIR_CONV_MAX_PAIRS`; :data:`FULL_PASS_MAX_PAIRS` in passes from
+    an empty state) one gather of the pairs, one GEMM per non-empty offset
     and one scatter-add (measured 1.5-3x faster than the engine on residual sets); above it
     (full passes) the engine's chunked gather-GEMM-scatter. ``identity``: the first table's
     centre column is ``o -> o`` (``z[o]`` for ``o < n_out``). ``cache``: per-table index
@@ -396,7 +411,7 @@ def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], ide
         if n_out <= FEW_ROWS:
             return F.linear(g.view(n_out, k * cin), cw.transposed(z.dtype))
         return g.view(n_out, k * cin) @ w.reshape(k * cin, -1)
-    if n_pairs <= PAIR_CONV_MAX_PAIRS:
+    if n_pairs <= max_pairs:
         pairs = _cached(cache, ("pairs", *tkey, identity), lambda: _offset_pairs(tables, identity))
         return _pair_conv(z, cw.offsets(z.dtype), pairs, n_out, identity)
     out = None
@@ -528,7 +543,7 @@ class IncSubMConv(StoredOp):
             tables.append(hat)
             parts.append(src.value_prev(ctx, geo.hat_rows))
         z = parts[0] if len(parts) == 1 else torch.cat(parts)
-        out = table_conv(z, self.conv_weight, tables, geo.identity, geo.kmaps)
+        out = table_conv(z, self.conv_weight, tables, geo.identity, geo.kmaps, ctx.max_pairs)
         if self.bias is not None and geo.new_pos.numel():
             out[geo.new_pos] += self.bias.to(out.dtype)
         return self._emit(ctx, Msg(self.level, geo.out_rows, out))
@@ -557,7 +572,7 @@ class IncDownConv(StoredOp):
         accumulates it and commits the sum when it runs)."""
         parents, table, kmaps = ctx.memo(("down", msg.level), [msg.rows],
                                          lambda: _down_geometry(ctx, msg.level, msg.rows))
-        out = table_conv(msg.delta, self.conv_weight, [table], cache=kmaps)
+        out = table_conv(msg.delta, self.conv_weight, [table], cache=kmaps, max_pairs=ctx.max_pairs)
         out = _bias_on_new(ctx, out, self.level, parents, self.bias)
         msg = Msg(self.level, parents, out)
         return self._emit(ctx, msg) if commit else ctx.note(msg)
@@ -604,7 +619,8 @@ class IncUpConv(StoredOp):
                 hat[old, k[old]] = msg.rows.numel() + torch.searchsorted(u, prow[old])
                 parts.append(self.srcs[0].value_prev(ctx, u))
                 tables.append(hat)
-        out = table_conv(torch.cat(parts) if len(parts) > 1 else parts[0], self.conv_weight, tables)
+        out = table_conv(torch.cat(parts) if len(parts) > 1 else parts[0], self.conv_weight, tables,
+                         max_pairs=ctx.max_pairs)
         out = _bias_on_new(ctx, out, lvl, out_rows, self.bias)
         return self._emit(ctx, Msg(lvl, out_rows, out))
 
