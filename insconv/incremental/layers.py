@@ -342,8 +342,9 @@ engine's chunked plans)."""
 FULL_PASS_MAX_PAIRS = 1 << 12
 """The same limit in a pass from an empty state (reset / refresh): there every site is an
 output and the engine's neighbour-pattern groups (GEMMs over several offsets at once) beat one
-GEMM per offset (one-off A/B, m32 on the 144 k-voxel 2 cm bench scene: reset 5.0-5.7 s with
-the residual-set limit, 3.7-4.7 s with this one, a plain full forward 3.7-4.1 s)."""
+GEMM per offset (one-off paired A/B, m32 on the 144 k-voxel 2 cm bench scene, together with
+the single-copy commit of a full pass: reset 3.89 -> 3.55 s, median of 4; a plain full forward
+3.27 s)."""
 
 
 class ConvWeight:
