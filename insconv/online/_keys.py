@@ -127,19 +127,6 @@ class KeyRows:
         """Every key, sorted ``[n]``, and its row ``[n]``."""
         return _merge(self._main, self._recent)
 
-    def keep(self, keep_rows: Tensor) -> Tensor:
-        """Keep the rows where ``keep_rows [n]`` (bool) holds, renumbered in order; returns
-        the kept old rows ``[n']`` (index values with it)."""
-        keys, rows = self.sorted()
-        kept = torch.nonzero(keep_rows).squeeze(1)
-        new_row = torch.full((self.n,), -1, dtype=torch.int64)
-        new_row[kept] = torch.arange(kept.numel(), dtype=torch.int64)
-        sel = keep_rows[rows]
-        self._main = (keys[sel], new_row[rows[sel]])
-        self._recent = (keys[:0], rows[:0])
-        self.n = kept.numel()
-        return kept
-
 
 def _merge(a: tuple[Tensor, Tensor], b: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
     """Union of two sorted ``(keys, rows)`` tables with disjoint keys (``b``'s keys in any order)."""

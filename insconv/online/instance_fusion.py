@@ -74,6 +74,13 @@ PAPER_FUSION = {"contact_radius": None, "merge_adjacent": False, "release_unassi
 whatever a configuration sets."""
 
 
+def _at(values: GrowBuffer, rows: Tensor, fill: int) -> Tensor:
+    """``values`` at ``rows [N]`` (int64), ``fill`` where a row is -1 (absent key)."""
+    if values.n == 0:
+        return torch.full_like(rows, fill)
+    return torch.where(rows >= 0, values.data[rows.clamp(min=0)], fill)
+
+
 @dataclass(frozen=True)
 class FusionStep:
     """What one update did for ``K`` current instances.
@@ -199,8 +206,7 @@ class InstanceFusion:
     def instance_of(self, keys) -> Tensor:
         """Global id (int64 ``[N]``, 0 = none) owning each voxel key ``[N]``."""
         k = query_keys(keys)
-        pos = self._rows.find(k)
-        return torch.where(pos >= 0, self._owner.data[pos.clamp(min=0)], 0) if len(self._rows) else torch.zeros_like(k)
+        return _at(self._owner, self._rows.find(k), 0)
 
     def _majority(self) -> Tensor:
         """Majority label per slot ``[cap]`` (lowest class on ties, -100 without labels)."""
@@ -350,9 +356,8 @@ class InstanceFusion:
         # voxels' previous owners and labels
         pos = self._rows.find(keys)
         found = pos >= 0
-        old_owner = torch.where(found, self._owner.data[pos.clamp(min=0)], 0) if len(self._rows) else torch.zeros_like(keys)
-        old_label = torch.where(old_owner > 0, self._label.data[pos.clamp(min=0)], IGNORE_LABEL) if len(self._rows) \
-            else torch.full_like(keys, IGNORE_LABEL)
+        old_owner = _at(self._owner, pos, 0)
+        old_label = torch.where(old_owner > 0, _at(self._label, pos, IGNORE_LABEL), IGNORE_LABEL)
         n_j = torch.bincount(ids, minlength=kk + 1)[1:]
         size_before = self._size.clone()
 

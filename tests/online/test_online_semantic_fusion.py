@@ -152,13 +152,6 @@ def test_key_rows_match_a_dictionary_across_merges():
     assert len(rows) == len(truth) == 3000
     keys, r = rows.sorted()
     assert keys.tolist() == sorted(truth) and r.tolist() == [truth[k] for k in sorted(truth)]
-    # keep: rows renumbered in order, the dropped keys absent
-    keep = torch.arange(3000) % 3 != 0
-    kept = rows.keep(keep)
-    assert kept.tolist() == [i for i in range(3000) if i % 3]
-    renum = {old: new for new, old in enumerate(kept.tolist())}
-    assert rows.find(pool).tolist() == [renum.get(truth[k], -1) for k in pool.tolist()]
-    assert len(rows) == 2000
 
 
 def test_semantic_fusion_state_survives_many_inserts():
