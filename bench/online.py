@@ -6,8 +6,9 @@ One synthetic furnished room (``generate_room(seed)``) scanned along a handheld 
 frames). The methods run in lockstep and, every ``--full-every`` frames, the ``full`` baseline's
 work on the current scene is timed in the same loop: a full network forward of every voxel and a full clustering of
 all of them. Per-frame means (ms), FPS and the speed-ups network-only and joint semantic +
-instance (network + clustering + fusion + semantic) are printed as markdown, with the
-issue's targets (network >= 10x, joint >= 15x faster than full).
+instance (network + clustering + fusion + semantic) are printed as markdown, with the 95th
+percentile and the maximum of the incremental frame's joint time (refresh frames and the coarse
+lag's catch-up steps are the slow ones) and the issue's targets (network >= 10x, joint >= 15x faster than full).
 
     .venv/bin/python bench/online.py                               # random m32 weights
     .venv/bin/python bench/online.py --artifact artifacts/m32      # a trained, exported model
@@ -93,6 +94,10 @@ def bench_networks(args, method: str) -> tuple:
     return incremental_from_model(model, method), PlainNetwork(model)
 
 
+JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
+"""Stages of an incremental frame's joint (semantic + instance) time: all but the TSDF."""
+
+
 def build(args, voxel: float, label: str) -> OnlinePipeline:
     method, unc = parse_method(label)
     net, plain = bench_networks(args, method)
@@ -166,10 +171,12 @@ def run(args, voxel: float, seq: InMemorySequence, labeler) -> list[dict]:
         pipe.finish(recs[-1])  # the coarse lag's last window counts on the last frame
         stage = {s: 1e3 * float(np.mean([r.timings.get(s, 0.0) for r in recs])) for s in STAGES}
         net = stage["network"] + stage["refresh"]
+        joint = [1e3 * sum(r.timings.get(s, 0.0) for s in JOINT_STAGES) for r in recs]
         r = {
             "label": label, "voxel": voxel, "frames": len(seq), "voxels": len(pipe.scene),
             "points": float(np.mean([r.num_input for r in recs])), "ins_net": net,
-            "ins_joint": net + sum(stage[s] for s in ("selection", "clustering", "fusion", "semantic")),
+            "ins_joint": float(np.mean(joint)), "ins_joint_p95": float(np.percentile(joint, 95)),
+            "ins_joint_max": float(np.max(joint)),
             "full_net": 1e3 * float(np.mean(full_net)), "full_joint": 1e3 * float(np.mean(full_joint)),
             "full_samples": len(full_net), "stages": stage,
         }  # fmt: skip
@@ -206,8 +213,8 @@ def main() -> None:
           f"load average {os.getloadavg()[0]:.1f}\n")
     rows = [r for v in args.voxels for r in run(args, v, seq, labeler)]
     print("| voxel | method | frames | final voxels | pts / frame | network ms | full network ms | speed-up "
-          "| joint ms | full joint ms | speed-up | FPS joint | FPS joint full |")
-    print("|" + " --- |" * 13)
+          "| joint ms | joint p95 / max ms | full joint ms | speed-up | FPS joint | FPS joint full |")
+    print("|" + " --- |" * 14)
     for r in rows:
         print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | {r['frames']} | {r['voxels']} | {r['points']:.0f} | "
               f"{r['ins_net']:.1f} | {r['full_net']:.1f} | {r['full_net'] / r['ins_net']:.1f}x | {r['ins_joint']:.1f} | "

@@ -27,6 +27,7 @@ class Level:
         self.parent = GrowBuffer((), torch.int64, device, fill=-1, min_capacity=256)
         self.child_k = GrowBuffer((), torch.int64, device, fill=-1, min_capacity=256)
         self.n_prev = 0
+        self.scratch: Tensor | None = None  # Pyramid.positions: int64 [> n], all -1 between calls
 
     @property
     def n(self) -> int:
@@ -38,7 +39,8 @@ class Level:
 
     @property
     def nbytes(self) -> int:
-        return self.sites.nbytes + self.parent.nbytes + self.child_k.nbytes
+        scratch = 0 if self.scratch is None else self.scratch.nbytes
+        return self.sites.nbytes + self.parent.nbytes + self.child_k.nbytes + scratch
 
 
 class Pyramid:
@@ -93,6 +95,24 @@ class Pyramid:
     def neighbours(self, level: int, rows: Tensor, offsets: Tensor) -> Tensor:
         """Rows of the sites at ``coords[rows] + offsets`` on ``level``: int64 ``[M, K]``, -1 absent."""
         return self.levels[level].sites.neighbours(rows, offsets)
+
+    def positions(self, level: int, rows: Tensor, query: Tensor) -> Tensor:
+        """Position (int64, ``query``'s shape) of each ``query`` row of ``level`` in ``rows``
+        (unique rows of that level, int64 ``[S]``), -1 where absent or where the query is -1.
+
+        O(S + Q) through a per-level scratch array that holds -1 between calls: ``rows`` write
+        their positions, the queries read, the rows are reset. Its last cell is never a row,
+        so a -1 query reads -1 (a sorted-set search cost 2-11x more here, one-off).
+        """
+        lv = self.levels[level]
+        if lv.scratch is None or lv.scratch.numel() <= lv.n:
+            lv.scratch = torch.full((lv.n + 1 + lv.n // 4,), -1, dtype=torch.int64, device=self.device)
+        scratch = lv.scratch
+        scratch[rows] = torch.arange(rows.numel(), device=rows.device)
+        try:
+            return scratch[query]
+        finally:
+            scratch[rows] = -1
 
     def parents(self, level: int, rows: Tensor) -> tuple[Tensor, Tensor]:
         """Parent rows on ``level + 1`` and child offsets ``k`` of ``rows`` on ``level``."""

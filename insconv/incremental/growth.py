@@ -268,14 +268,3 @@ class SiteSet:
         q[:, :, 1:] += offsets.to(torch.int64)[None]
         return self.lookup(q)
 
-
-def positions(sorted_set: Tensor, query: Tensor) -> Tensor:
-    """Position of each ``query`` value in the sorted unique int64 ``sorted_set``, -1 if absent.
-
-    Negative query values (the -1 of a failed lookup) map to -1.
-    """
-    if sorted_set.numel() == 0 or query.numel() == 0:
-        return torch.full(query.shape, -1, dtype=torch.int64, device=query.device)
-    pos = torch.searchsorted(sorted_set, query).clamp_(max=sorted_set.numel() - 1)
-    hit = (sorted_set[pos] == query) & (query >= 0)
-    return torch.where(hit, pos, torch.full_like(pos, -1))

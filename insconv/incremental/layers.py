@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from insconv.incremental.geometry import Pyramid
-from insconv.incremental.growth import GrowBuffer, positions
+from insconv.incremental.growth import GrowBuffer
 from insconv.sparse.conv import gather_gemm_scatter
 from insconv.sparse.kernel_map import KernelMap, kernel_offsets
 
@@ -469,7 +469,7 @@ def ssc_geometry(ctx: StepContext, level: int, rows: Tensor, offsets: Tensor) ->
     else:
         out_rows = rows
         table = pyr.neighbours(level, rows, offsets)
-    pos = positions(rows, table)
+    pos = pyr.positions(level, rows, table)
     geo = SSCGeometry(out_rows, pos, ctx.new_positions(level, out_rows), centre if out_rows is rows else None)
     if geo.new_pos.numel():
         tn = table[geo.new_pos]
@@ -477,16 +477,16 @@ def ssc_geometry(ctx: StepContext, level: int, rows: Tensor, offsets: Tensor) ->
         if bool(old.any()):
             geo.hat_rows = torch.unique(tn[old])
             hat = torch.full_like(table, -1)
-            hat[geo.new_pos] = torch.where(old, positions(geo.hat_rows, tn), torch.full_like(tn, -1))
+            hat[geo.new_pos] = pyr.positions(level, geo.hat_rows, tn)  # -1 on new rows too
             geo.hat = _shift(hat, rows.numel())
     if ctx.mode == "ins_np" or ctx.recorder is not None:
         shell_mask = (table >= 0) & (pos < 0)
         if bool(shell_mask.any()):
             geo.shell = torch.unique(table[shell_mask])
-            pm = positions(rows, pyr.neighbours(level, geo.shell, offsets))
+            pm = pyr.positions(level, rows, pyr.neighbours(level, geo.shell, offsets))
             geo.np_m, j = (pm >= 0).nonzero(as_tuple=True)
             geo.np_n = pm[geo.np_m, j]
-            geo.pos_np = torch.where(shell_mask, rows.numel() + positions(geo.shell, table), pos)
+            geo.pos_np = torch.where(shell_mask, rows.numel() + pyr.positions(level, geo.shell, table), pos)
             if geo.hat is not None:
                 geo.hat_np = _shift(geo.hat, geo.shell.numel())
     return geo
@@ -552,9 +552,9 @@ class IncSubMConv(StoredOp):
 
 def _down_geometry(ctx: StepContext, level: int, rows: Tensor) -> tuple[Tensor, Tensor, dict]:
     prow, k = ctx.pyr.parents(level, rows)
-    parents = torch.unique(prow)
+    parents, ppos = torch.unique(prow, return_inverse=True)
     table = torch.full((parents.numel(), 8), -1, dtype=torch.int64, device=rows.device)
-    table[torch.searchsorted(parents, prow), k] = torch.arange(rows.numel(), device=rows.device)
+    table[ppos, k] = torch.arange(rows.numel(), device=rows.device)
     return parents, table, {}
 
 
@@ -606,7 +606,7 @@ class IncUpConv(StoredOp):
         else:
             out_rows = skip_rows
         prow, k = pyr.parents(lvl, out_rows)
-        ipos = prow if ctx.from_empty else positions(msg.rows, prow)
+        ipos = prow if ctx.from_empty else pyr.positions(lvl + 1, msg.rows, prow)
         n_out = out_rows.numel()
         table = torch.full((n_out, 8), -1, dtype=torch.int64, device=out_rows.device)
         table[torch.arange(n_out, device=out_rows.device), k] = ipos
@@ -615,9 +615,9 @@ class IncUpConv(StoredOp):
         if new.numel() and not ctx.from_empty:
             old = new[prow[new] < ctx.n_prev[lvl + 1]]
             if old.numel():
-                u = torch.unique(prow[old])
+                u, u_pos = torch.unique(prow[old], return_inverse=True)
                 hat = torch.full_like(table, -1)
-                hat[old, k[old]] = msg.rows.numel() + torch.searchsorted(u, prow[old])
+                hat[old, k[old]] = msg.rows.numel() + u_pos
                 parts.append(self.srcs[0].value_prev(ctx, u))
                 tables.append(hat)
         out = table_conv(torch.cat(parts) if len(parts) > 1 else parts[0], self.conv_weight, tables,
@@ -633,8 +633,8 @@ def union_rows(msgs: tuple[Msg, ...]) -> tuple[Tensor, list[Tensor | None]]:
     if all(m.rows is rows or (m.rows.numel() == rows.numel() and bool(torch.equal(m.rows, rows)))
            for m in msgs[1:]):
         return rows, [None] * len(msgs)
-    u = torch.unique(torch.cat([m.rows for m in msgs]))
-    return u, [torch.searchsorted(u, m.rows) for m in msgs]
+    u, inverse = torch.unique(torch.cat([m.rows for m in msgs]), return_inverse=True)
+    return u, list(inverse.split([m.rows.numel() for m in msgs]))
 
 
 def spread(delta: Tensor, p: Tensor | None, n: int) -> Tensor:

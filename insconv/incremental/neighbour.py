@@ -24,8 +24,6 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from insconv.incremental.growth import positions
-
 
 @dataclass
 class NeighbourWeights:
@@ -157,16 +155,16 @@ class CalibrationRecorder:
         if s is None or s.numel() == 0:
             return None
         table = pyr.neighbours(level, s, offs)
-        shell_mask = (table >= 0) & (positions(s, table) < 0)
+        shell_mask = (table >= 0) & (pyr.positions(level, s, table) < 0)
         if not bool(shell_mask.any()):
             return None
         m = torch.unique(table[shell_mask])
-        pm = positions(s, pyr.neighbours(level, m, offs))
+        pm = pyr.positions(level, s, pyr.neighbours(level, m, offs))
         m_idx, j = (pm >= 0).nonzero(as_tuple=True)
-        pr_n = positions(msg.rows, s)
+        pr_n = pyr.positions(level, msg.rows, s)
         if bool((pr_n < 0).any()):
             raise RuntimeError(f"{op.name}: exact residual set does not contain the ins set")
-        pr_m = positions(msg.rows, m)
+        pr_m = pyr.positions(level, msg.rows, m)
         zero = torch.zeros((), dtype=msg.delta.dtype, device=msg.delta.device)
         t_m = torch.where((pr_m >= 0)[:, None], msg.delta[pr_m.clamp(min=0)], zero)
         src = op.srcs[0]

@@ -8,6 +8,7 @@ import torch
 from incremental.inckit import scene_sequence, tiny_model
 
 from insconv.incremental import IncrementalNet
+from insconv.incremental.geometry import Pyramid
 from insconv.incremental.growth import GrowBuffer, SiteSet
 from insconv.incremental.validate import full_forward
 from insconv.sparse import CoordIndex, SparseLeakyReLU, kernel_offsets
@@ -271,3 +272,23 @@ def test_site_set_matches_coord_index(dense_cells):
     want = coords[rows].to(torch.int64)[:, None, :].repeat(1, 27, 1)
     want[:, :, 1:] += offs
     assert torch.equal(sites.neighbours(rows, offs), ref.lookup(want))
+
+
+def test_pyramid_positions_match_a_dictionary_as_the_level_grows():
+    g = torch.Generator().manual_seed(1)
+    pyr = Pyramid(2)
+    pts = torch.unique(torch.randint(0, 30, (4000, 3), generator=g), dim=0)
+    coords = torch.cat([torch.zeros(pts.shape[0], 1, dtype=torch.int64), pts], 1).to(torch.int32)
+    for chunk in torch.split(coords[torch.randperm(coords.shape[0], generator=g)], 700):
+        pyr.add_sites(chunk)  # the scratch array regrows with the level
+        n = pyr.levels[0].n
+        rows = torch.sort(torch.randperm(n, generator=g)[: n // 3]).values
+        query = torch.randint(-1, n, (50, 27), generator=g)
+        where = {int(r): i for i, r in enumerate(rows)}
+        want = torch.tensor([[where.get(int(q), -1) for q in line] for line in query])
+        assert torch.equal(pyr.positions(0, rows, query), want)
+        assert bool((pyr.levels[0].scratch == -1).all())  # reset between calls
+    assert pyr.positions(0, rows[:0], query).eq(-1).all()
+    with pytest.raises(IndexError):
+        pyr.positions(0, rows, torch.tensor([pyr.levels[0].scratch.numel()]))
+    assert bool((pyr.levels[0].scratch == -1).all())  # also after a failed query
