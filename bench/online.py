@@ -218,8 +218,8 @@ def main() -> None:
     for r in rows:
         print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | {r['frames']} | {r['voxels']} | {r['points']:.0f} | "
               f"{r['ins_net']:.1f} | {r['full_net']:.1f} | {r['full_net'] / r['ins_net']:.1f}x | {r['ins_joint']:.1f} | "
-              f"{r['full_joint']:.1f} | {r['full_joint'] / r['ins_joint']:.1f}x | {1e3 / r['ins_joint']:.1f} | "
-              f"{1e3 / r['full_joint']:.2f} |")
+              f"{r['ins_joint_p95']:.0f} / {r['ins_joint_max']:.0f} | {r['full_joint']:.1f} | "
+              f"{r['full_joint'] / r['ins_joint']:.1f}x | {1e3 / r['ins_joint']:.1f} | {1e3 / r['full_joint']:.2f} |")
     print("\nPer-frame stage means (ms; the incremental rows' joint time is selection + network + refresh "
           "+ clustering + fusion + semantic):\n")
     print("| voxel | method | " + " | ".join(STAGES) + " |")

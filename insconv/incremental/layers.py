@@ -628,11 +628,13 @@ class IncUpConv(StoredOp):
 
 def union_rows(msgs: tuple[Msg, ...]) -> tuple[Tensor, list[Tensor | None]]:
     """Union of the rows of messages of one level and each message's positions in it
-    (None where a message already has exactly those rows)."""
-    rows = msgs[0].rows
-    if all(m.rows is rows or (m.rows.numel() == rows.numel() and bool(torch.equal(m.rows, rows)))
-           for m in msgs[1:]):
-        return rows, [None] * len(msgs)
+    (None where a message already has exactly those rows). When every non-empty message has
+    the same rows, the union is that very tensor (so geometry memoised on it is reused, e.g.
+    by the post blocks of a level whose lagging inner branch sent nothing)."""
+    rows = next((m.rows for m in msgs if m.rows.numel()), msgs[0].rows)
+    if all(m.rows is rows or m.rows.numel() == 0 or (m.rows.numel() == rows.numel() and bool(torch.equal(m.rows, rows)))
+           for m in msgs):
+        return rows, [None if m.rows.numel() == rows.numel() else m.rows for m in msgs]
     u, inverse = torch.unique(torch.cat([m.rows for m in msgs]), return_inverse=True)
     return u, list(inverse.split([m.rows.numel() for m in msgs]))
 
