@@ -414,3 +414,18 @@ def test_up_conv_sibling_rule(rule):
     else:
         assert torch.equal(msg.rows, runner.pyr.children(1, parents))
         assert msg.rows.numel() > b.numel()
+
+
+def test_union_rows_keeps_one_shared_row_set_and_spreads_the_rest():
+    a = inc_layers.Msg(0, torch.tensor([2, 5, 9]), torch.ones(3, 2))
+    empty = inc_layers.Msg(0, a.rows[:0], torch.zeros(0, 2))
+    rows, pos = inc_layers.union_rows((a, empty))
+    assert rows is a.rows and pos[0] is None  # geometry memoised on a.rows stays valid
+    assert torch.equal(inc_layers.spread(empty.delta, pos[1], 3), torch.zeros(3, 2))
+    same = inc_layers.Msg(0, a.rows.clone(), torch.full((3, 2), 2.0))
+    rows, pos = inc_layers.union_rows((empty, a, same))
+    assert rows is a.rows and pos[1:] == [None, None]
+    b = inc_layers.Msg(0, torch.tensor([1, 5]), torch.full((2, 2), 3.0))
+    s = inc_layers.add_msgs(a, b)
+    assert torch.equal(s.rows, torch.tensor([1, 2, 5, 9]))
+    assert torch.equal(s.delta[:, 0], torch.tensor([3.0, 1.0, 4.0, 1.0]))
