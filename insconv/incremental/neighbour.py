@@ -66,10 +66,10 @@ def _weighted_sum(w: Tensor, x_n: Tensor, d_n: Tensor, m_idx: Tensor, n_idx: Ten
     """
     c = d_n.shape[1]
     acc = torch.promote_types(d_n.dtype, torch.float32)
-    v = -(x_n.to(acc) @ w.to(acc))
-    e = torch.exp((v - v.max().detach()).clamp(min=-80.0)) if v.numel() else v
-    rows = torch.cat([e[:, None] * d_n.to(acc), e[:, None]], dim=1)
-    sums = torch.zeros(q, c + 1, dtype=acc, device=d_n.device).index_add(0, m_idx, rows[n_idx])
+    s = torch.mv(x_n.to(acc), w.to(acc))  # exponent -(x_n w) shifted by its max: min(s) - s
+    e = torch.exp((s.min().detach() - s).clamp(min=-80.0))[:, None] if s.numel() else s[:, None]
+    rows = torch.cat([e * d_n.to(acc), e], dim=1)
+    sums = torch.zeros(q, c + 1, dtype=acc, device=d_n.device).index_add_(0, m_idx, rows.index_select(0, n_idx))
     return (sums[:, :c] / sums[:, c:]).to(d_n.dtype)
 
 
