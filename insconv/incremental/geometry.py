@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from insconv.incremental.growth import GrowBuffer, SiteSet
+from insconv.incremental.growth import GrowBuffer, SiteSet, gather
 from insconv.sparse.coords import pack_keys, unpack_keys
 
 CHILD_OFFSETS = torch.tensor([[ox, oy, oz] for ox in (0, 1) for oy in (0, 1) for oz in (0, 1)],
@@ -27,7 +27,7 @@ class Level:
         self.parent = GrowBuffer((), torch.int64, device, fill=-1, min_capacity=256)
         self.child_k = GrowBuffer((), torch.int64, device, fill=-1, min_capacity=256)
         self.n_prev = 0
-        self.scratch: Tensor | None = None  # Pyramid.positions: int64 [> n], all -1 between calls
+        self.scratch: Tensor | None = None  # Pyramid.positions: int64 [>= n + 1], all -1 between calls
 
     @property
     def n(self) -> int:
@@ -100,19 +100,20 @@ class Pyramid:
         """Position (int64, ``query``'s shape) of each ``query`` row of ``level`` in ``rows``
         (unique rows of that level, int64 ``[S]``), -1 where absent or where the query is -1.
 
-        O(S + Q) through a per-level scratch array that holds -1 between calls: ``rows`` write
-        their positions, the queries read, the rows are reset. Its last cell is never a row,
-        so a -1 query reads -1 (a sorted-set search cost 2-11x more here, one-off).
+        O(S + Q) through a per-level scratch array that holds -1 between calls: cell ``r + 1``
+        of each of ``rows`` takes its position, the queries read cell ``q + 1`` (cell 0, never
+        written, answers -1), the cells are reset (a sorted-set search cost 2-11x more here,
+        one-off micro-benchmark).
         """
         lv = self.levels[level]
         if lv.scratch is None or lv.scratch.numel() <= lv.n:
             lv.scratch = torch.full((lv.n + 1 + lv.n // 4,), -1, dtype=torch.int64, device=self.device)
-        scratch = lv.scratch
-        scratch[rows] = torch.arange(rows.numel(), device=rows.device)
+        scratch, cells = lv.scratch, rows + 1
+        scratch[cells] = torch.arange(rows.numel(), device=rows.device)
         try:
-            return scratch[query]
+            return gather(scratch, query + 1)
         finally:
-            scratch[rows] = -1
+            scratch[cells] = -1
 
     def parents(self, level: int, rows: Tensor) -> tuple[Tensor, Tensor]:
         """Parent rows on ``level + 1`` and child offsets ``k`` of ``rows`` on ``level``."""

@@ -250,7 +250,7 @@ class SiteSet:
         if self._grid is not None:
             inside = ((q >= self._lo) & (q <= self._hi)).all(dim=-1)
             flat = torch.where(inside, self._flat(q), torch.zeros((), dtype=torch.int64, device=q.device))
-            found = self._grid[flat].to(torch.int64)
+            found = gather(self._grid, flat).to(torch.int64)
             return torch.where(inside, found, torch.full_like(found, -1))
         bkey, local = self._split(q)
         bid = self._blocks.lookup(bkey)
@@ -259,12 +259,18 @@ class SiteSet:
 
     def neighbours(self, rows: Tensor, offsets: Tensor) -> Tensor:
         """Rows of ``coords[rows] + offsets``: int64 ``[M, K]`` (-1 absent); offsets ``[K, 3]``."""
-        base = self.coords.data[rows].to(torch.int64)
+        base = self.coords.data.index_select(0, rows).to(torch.int64)
         if self._grid is not None and int(offsets.abs().max()) <= self.pad:
             # every base row lies inside the box shrunk by `pad`, so no bounds check is needed
             off = (offsets.to(torch.int64) * self._strides[1:]).sum(dim=1)
-            return self._grid[self._flat(base)[:, None] + off[None, :]].to(torch.int64)
+            return gather(self._grid, self._flat(base)[:, None] + off[None, :]).to(torch.int64)
         q = base[:, None, :].repeat(1, offsets.shape[0], 1)
         q[:, :, 1:] += offsets.to(torch.int64)[None]
         return self.lookup(q)
 
+
+def gather(table: Tensor, index: Tensor) -> Tensor:
+    """``table[index]`` for a 1-D ``table`` and an integer ``index`` of any shape, through
+    ``index_select``: 3-4x faster than advanced indexing on CPU at the sizes of a step (one-off
+    micro-benchmark, 15 k indices)."""
+    return table.index_select(0, index.reshape(-1)).view(index.shape)

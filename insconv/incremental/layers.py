@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from insconv.incremental.geometry import Pyramid
-from insconv.incremental.growth import GrowBuffer
+from insconv.incremental.growth import GrowBuffer, gather
 from insconv.sparse.conv import gather_gemm_scatter
 from insconv.sparse.kernel_map import KernelMap, kernel_offsets
 
@@ -296,19 +296,19 @@ def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, T
     offsets and their pair counts."""
     ks, ins, outs = [], [], []
     for i, t in enumerate(tables):
-        tt = t.t()
-        valid = tt >= 0
+        valid = t.t() >= 0
         if i == 0 and identity is not None:
             valid[identity] = False
         k, o = valid.nonzero(as_tuple=True)
         ks.append(k)
         outs.append(o)
-        ins.append(tt[k, o])
+        ins.append(gather(t.reshape(-1), o * t.shape[1] + k))
     k = torch.cat(ks)
     order = torch.argsort(k, stable=True)
     counts = torch.bincount(k, minlength=tables[0].shape[1]).tolist()
     ks = [kk for kk, c in enumerate(counts) if c]
-    return torch.cat(ins)[order], torch.cat(outs)[order], ks, [counts[kk] for kk in ks]
+    return (torch.cat(ins).index_select(0, order), torch.cat(outs).index_select(0, order), ks,
+            [counts[kk] for kk in ks])
 
 
 def _pair_conv(z: Tensor, w: tuple[Tensor, ...], pairs: tuple, n_out: int, identity: int | None) -> Tensor:
@@ -472,7 +472,7 @@ def ssc_geometry(ctx: StepContext, level: int, rows: Tensor, offsets: Tensor) ->
     pos = pyr.positions(level, rows, table)
     geo = SSCGeometry(out_rows, pos, ctx.new_positions(level, out_rows), centre if out_rows is rows else None)
     if geo.new_pos.numel():
-        tn = table[geo.new_pos]
+        tn = table.index_select(0, geo.new_pos)
         old = (tn >= 0) & (tn < n_prev)
         if bool(old.any()):
             geo.hat_rows = torch.unique(tn[old])
@@ -485,7 +485,7 @@ def ssc_geometry(ctx: StepContext, level: int, rows: Tensor, offsets: Tensor) ->
             geo.shell = torch.unique(table[shell_mask])
             pm = pyr.positions(level, rows, pyr.neighbours(level, geo.shell, offsets))
             geo.np_m, j = (pm >= 0).nonzero(as_tuple=True)
-            geo.np_n = pm[geo.np_m, j]
+            geo.np_n = gather(pm.reshape(-1), geo.np_m * pm.shape[1] + j)
             geo.pos_np = torch.where(shell_mask, rows.numel() + pyr.positions(level, geo.shell, table), pos)
             if geo.hat is not None:
                 geo.hat_np = _shift(geo.hat, geo.shell.numel())
