@@ -293,22 +293,16 @@ def _pair_counts(tables: list[Tensor]) -> tuple[int, int]:
 def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, Tensor, list[int], list[int]]:
     """Pairs of all ``tables [n_out, K]`` sorted by offset, without the first table's
     ``identity`` column: input positions ``[P]``, output positions ``[P]``, the non-empty
-    offsets and their pair counts."""
-    ks, ins, outs = [], [], []
-    for i, t in enumerate(tables):
-        valid = t.t() >= 0
-        if i == 0 and identity is not None:
-            valid[identity] = False
-        k, o = valid.nonzero(as_tuple=True)
-        ks.append(k)
-        outs.append(o)
-        ins.append(gather(t.reshape(-1), o * t.shape[1] + k))
-    k = torch.cat(ks)
-    order = torch.argsort(k, stable=True)
-    counts = torch.bincount(k, minlength=tables[0].shape[1]).tolist()
-    ks = [kk for kk, c in enumerate(counts) if c]
-    return (torch.cat(ins).index_select(0, order), torch.cat(outs).index_select(0, order), ks,
-            [counts[kk] for kk in ks])
+    offsets and their pair counts (one ``nonzero`` over the tables side by side, offset-major)."""
+    n_out, k = tables[0].shape
+    tt = (torch.cat(tables) if len(tables) > 1 else tables[0]).t().contiguous()  # [K, T * n_out]
+    valid = tt >= 0
+    if identity is not None:
+        valid[identity, :n_out] = False
+    kk, o = valid.nonzero(as_tuple=True)
+    counts = torch.bincount(kk, minlength=k).tolist()
+    ks = [i for i, c in enumerate(counts) if c]
+    return gather(tt.view(-1), kk * tt.shape[1] + o), o.remainder(n_out), ks, [counts[i] for i in ks]
 
 
 def _pair_conv(z: Tensor, w: tuple[Tensor, ...], pairs: tuple, n_out: int, identity: int | None) -> Tensor:
