@@ -290,32 +290,48 @@ def _pair_counts(tables: list[Tensor]) -> tuple[int, int]:
     return int(sum(int(v.sum()) for v in valid)), int(used.sum())
 
 
-def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, Tensor, list[int], list[int]]:
+def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, Tensor, list[int], list[int], Tensor]:
     """Pairs of all ``tables [n_out, K]`` sorted by offset, without the first table's
     ``identity`` column: input positions ``[P]``, output positions ``[P]``, the non-empty
-    offsets and their pair counts (one ``nonzero`` over the tables side by side, offset-major)."""
+    offsets, their pair counts and the group ends of all ``K`` offsets (int32 ``[K]``, for
+    ``grouped_mm``); one ``nonzero`` over the tables side by side, offset-major."""
     n_out, k = tables[0].shape
     tt = (torch.cat(tables) if len(tables) > 1 else tables[0]).t().contiguous()  # [K, T * n_out]
     valid = tt >= 0
     if identity is not None:
         valid[identity, :n_out] = False
     kk, o = valid.nonzero(as_tuple=True)
-    counts = torch.bincount(kk, minlength=k).tolist()
+    per_offset = torch.bincount(kk, minlength=k)
+    counts = per_offset.tolist()
     ks = [i for i, c in enumerate(counts) if c]
-    return gather(tt.view(-1), kk * tt.shape[1] + o), o.remainder(n_out), ks, [counts[i] for i in ks]
+    return (gather(tt.view(-1), kk * tt.shape[1] + o), o.remainder(n_out), ks, [counts[i] for i in ks],
+            per_offset.cumsum(0).to(torch.int32))
 
 
-def _pair_conv(z: Tensor, w: tuple[Tensor, ...], pairs: tuple, n_out: int, identity: int | None) -> Tensor:
-    """One gather of the pairs, one GEMM per non-empty offset (``w``: the per-offset weights
-    ``[C_in, C_out]``), one scatter-add; the ``identity`` offset (``o -> o``) is one GEMM on
-    ``z[:n_out]`` straight into the output."""
-    in_idx, out_idx, ks, sizes = pairs
-    cout = w[0].shape[1]
+def _one_grouped_mm(g: Tensor, w: Tensor) -> bool:
+    """Whether ``F.grouped_mm`` takes these operands (CPU, float32 / half types, rows of a
+    multiple of 16 bytes): one call for all offsets instead of one ``mm`` each (7-10 % less per
+    level-0 conv, one-off micro-benchmark)."""
+    size = g.element_size()
+    return (g.device.type == "cpu" and g.dtype in (torch.float32, torch.bfloat16, torch.float16)
+            and (w.shape[1] * size) % 16 == 0 and (w.shape[2] * size) % 16 == 0)
+
+
+def _pair_conv(z: Tensor, w: Tensor, w_offsets: tuple[Tensor, ...], pairs: tuple, n_out: int,
+               identity: int | None) -> Tensor:
+    """One gather of the pairs, the GEMMs of all non-empty offsets (``w [K, C_in, C_out]``, or
+    its per-offset views ``w_offsets``; one ``grouped_mm`` where it applies), one scatter-add;
+    the ``identity`` offset (``o -> o``) is one GEMM on ``z[:n_out]`` straight into the output."""
+    in_idx, out_idx, ks, sizes, ends = pairs
+    cout = w.shape[2]
     g = z.index_select(0, in_idx)
-    y = g.new_empty((g.shape[0], cout))
-    for gk, yk, k in zip(g.split(sizes), y.split(sizes), ks):
-        torch.mm(gk, w[k], out=yk)
-    out = z.new_zeros((n_out, cout)) if identity is None else z[:n_out] @ w[identity]
+    if _one_grouped_mm(g, w):
+        y = F.grouped_mm(g, w, offs=ends)
+    else:
+        y = g.new_empty((g.shape[0], cout))
+        for gk, yk, k in zip(g.split(sizes), y.split(sizes), ks):
+            torch.mm(gk, w_offsets[k], out=yk)
+    out = z.new_zeros((n_out, cout)) if identity is None else z[:n_out] @ w_offsets[identity]
     return out.index_add_(0, out_idx, y)
 
 
@@ -408,7 +424,7 @@ def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], ide
         return g.view(n_out, k * cin) @ w.reshape(k * cin, -1)
     if n_pairs <= max_pairs:
         pairs = _cached(cache, ("pairs", *tkey, identity), lambda: _offset_pairs(tables, identity))
-        return _pair_conv(z, cw.offsets(z.dtype), pairs, n_out, identity)
+        return _pair_conv(z, w, cw.offsets(z.dtype), pairs, n_out, identity)
     out = None
     for i, t in enumerate(tables):
         ident = identity if i == 0 and n_in == n_out else None
