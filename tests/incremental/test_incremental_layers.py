@@ -167,24 +167,27 @@ DENSE = {"DENSE_WASTE_LIMIT": 1 << 60, "ABSENT_WEIGHT_LIMIT": 1 << 60}
                          ids=["dense", "dense_few_rows", "pairs", "pairs_absent_offsets", "engine"])
 @pytest.mark.parametrize("identity", [None, 13])
 @pytest.mark.parametrize("n_out", [40, 3])
-def test_table_conv_paths_equal_reference(path, identity, n_out, monkeypatch):
+@pytest.mark.parametrize("dtype, cin, cout, tol", [(DT, 5, 3, TOL), (torch.float32, 8, 4, 1e-5)],
+                         ids=["float64", "float32_grouped_mm"])  # pair path: mm per offset / one grouped_mm
+def test_table_conv_paths_equal_reference(path, identity, n_out, dtype, cin, cout, tol, monkeypatch):
     for name, value in path.items():
         monkeypatch.setattr(inc_layers, name, value)
     torch.manual_seed(0)
     n_in, k = 55, 27
-    z, w = torch.randn(n_in, 5, dtype=DT), torch.randn(k, 5, 3, dtype=DT)
+    z, w = torch.randn(n_in, cin, dtype=dtype), torch.randn(k, cin, cout, dtype=dtype)
     density = 0.3 if n_out > 3 else 0.05  # few rows: most offsets empty
     tables = [torch.where(torch.rand(n_out, k) < density, torch.randint(0, n_in, (n_out, k)), -1) for _ in range(2)]
     if identity is not None:
         tables[0][:, identity] = torch.arange(n_out)
-    ref = torch.zeros(n_out, 3, dtype=DT)
+    ref = torch.zeros(n_out, cout, dtype=DT)
     for t in tables:
         for o, kk in (t >= 0).nonzero().tolist():
-            ref[o] += z[t[o, kk]] @ w[kk]
+            ref[o] += z[t[o, kk]].to(DT) @ w[kk].to(DT)
     cache, cw = {}, ConvWeight(w)
+    assert inc_layers._one_grouped_mm(z, w) == (dtype == torch.float32)
     for _ in range(2):  # built, then from the cache
-        assert torch.allclose(table_conv(z, w, tables, identity, cache), ref, atol=TOL)
-        assert torch.allclose(table_conv(z, cw, tables, identity, cache), ref, atol=TOL)
+        assert torch.allclose(table_conv(z, w, tables, identity, cache).to(DT), ref, atol=tol)
+        assert torch.allclose(table_conv(z, cw, tables, identity, cache).to(DT), ref, atol=tol)
 
 
 def test_conv_weight_layouts_follow_in_place_changes():
