@@ -283,11 +283,8 @@ def _padded_index(table: Tensor, pad: int) -> Tensor:
 
 def _pair_counts(tables: list[Tensor]) -> tuple[int, int]:
     """Pairs in ``tables [n_out, K]`` and offsets with at least one pair."""
-    valid = [t >= 0 for t in tables]
-    used = valid[0].any(0)
-    for v in valid[1:]:
-        used |= v.any(0)
-    return int(sum(int(v.sum()) for v in valid)), int(used.sum())
+    per_offset = sum((t >= 0).sum(0) for t in tables)
+    return int(per_offset.sum()), int(per_offset.count_nonzero())
 
 
 def _offset_pairs(tables: list[Tensor], identity: int | None) -> tuple[Tensor, Tensor, list[int], list[int], Tensor]:
