@@ -115,6 +115,21 @@ class Pyramid:
         finally:
             scratch[cells] = -1
 
+    def shell(self, level: int, rows: Tensor, table: Tensor, pos: Tensor,
+              offsets: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+        """Active sites outside the set ``rows`` next to it, and their neighbour pairs into it
+        (the ``(m, n)`` of Eq. 6). ``table [n, K]``: neighbour rows of some sites (-1: none);
+        ``pos``: their :meth:`positions` in ``rows``. Returns the mask ``[n, K]`` of table
+        entries outside ``rows``, the sorted unique shell rows ``M``, and ``m_idx`` / ``n_idx``
+        ``[E]`` (positions in ``M`` / in ``rows``); None when every neighbour is in ``rows``."""
+        outside = (table >= 0) & (pos < 0)
+        if not bool(outside.any()):
+            return None
+        shell = torch.unique(table[outside])
+        pm = self.positions(level, rows, self.neighbours(level, shell, offsets))
+        m_idx, j = (pm >= 0).nonzero(as_tuple=True)
+        return outside, shell, m_idx, gather(pm.reshape(-1), m_idx * pm.shape[1] + j)
+
     def parents(self, level: int, rows: Tensor) -> tuple[Tensor, Tensor]:
         """Parent rows on ``level + 1`` and child offsets ``k`` of ``rows`` on ``level``."""
         lv = self.levels[level]

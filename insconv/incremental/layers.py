@@ -314,12 +314,12 @@ def _one_grouped_mm(g: Tensor, w: Tensor) -> bool:
             and (w.shape[1] * size) % 16 == 0 and (w.shape[2] * size) % 16 == 0)
 
 
-def _pair_conv(z: Tensor, w: Tensor, w_offsets: tuple[Tensor, ...], pairs: tuple, n_out: int,
-               identity: int | None) -> Tensor:
-    """One gather of the pairs, the GEMMs of all non-empty offsets (``w [K, C_in, C_out]``, or
-    its per-offset views ``w_offsets``; one ``grouped_mm`` where it applies), one scatter-add;
-    the ``identity`` offset (``o -> o``) is one GEMM on ``z[:n_out]`` straight into the output."""
+def _pair_conv(z: Tensor, cw: ConvWeight, pairs: tuple, n_out: int, identity: int | None) -> Tensor:
+    """One gather of the pairs, the GEMMs of all non-empty offsets (one ``grouped_mm`` where it
+    applies, else one ``mm`` per offset), one scatter-add; the ``identity`` offset (``o -> o``)
+    is one GEMM on ``z[:n_out]`` straight into the output."""
     in_idx, out_idx, ks, sizes, ends = pairs
+    w, w_offsets = cw.stacked(z.dtype), cw.offsets(z.dtype)
     cout = w.shape[2]
     g = z.index_select(0, in_idx)
     if _one_grouped_mm(g, w):
@@ -356,8 +356,9 @@ the single-copy commit of a full pass: reset 3.89 -> 3.55 s, median of 4; a plai
 
 class ConvWeight:
     """A conv weight ``[K, C_in, C_out]`` (shared with the model) and, on demand per dtype,
-    its per-offset views ``K x [C_in, C_out]`` and its ``[C_out, K * C_in]`` layout for
-    :data:`FEW_ROWS` matmuls (a copy), rebuilt when the weight changes (in place, or moved)."""
+    its detached stacked form, its per-offset views ``K x [C_in, C_out]`` and its
+    ``[C_out, K * C_in]`` layout for :data:`FEW_ROWS` matmuls (a copy), rebuilt when the
+    weight changes (in place, or moved)."""
 
     def __init__(self, weight: Tensor) -> None:
         self.weight = weight
@@ -371,9 +372,13 @@ class ConvWeight:
             self._layouts[(kind, dtype)] = hit
         return hit[1]
 
+    def stacked(self, dtype: torch.dtype) -> Tensor:
+        """The weight ``[K, C_in, C_out]`` in ``dtype``, detached and contiguous (``grouped_mm``)."""
+        return self._layout("stacked", dtype, lambda w: w.contiguous())
+
     def offsets(self, dtype: torch.dtype) -> tuple[Tensor, ...]:
-        """Per-offset weights ``K x [C_in, C_out]`` (views of the weight in ``dtype``)."""
-        return self._layout("offsets", dtype, lambda w: tuple(w.unbind(0)))
+        """Per-offset weights ``K x [C_in, C_out]`` (views of :meth:`stacked`)."""
+        return self._layout("offsets", dtype, lambda w: tuple(self.stacked(dtype).unbind(0)))
 
     def transposed(self, dtype: torch.dtype) -> Tensor:
         """The weight as ``[C_out, K * C_in]`` (contiguous copy)."""
@@ -421,7 +426,7 @@ def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], ide
         return g.view(n_out, k * cin) @ w.reshape(k * cin, -1)
     if n_pairs <= max_pairs:
         pairs = _cached(cache, ("pairs", *tkey, identity), lambda: _offset_pairs(tables, identity))
-        return _pair_conv(z, w, cw.offsets(z.dtype), pairs, n_out, identity)
+        return _pair_conv(z, cw, pairs, n_out, identity)
     out = None
     for i, t in enumerate(tables):
         ident = identity if i == 0 and n_in == n_out else None
@@ -487,12 +492,9 @@ def ssc_geometry(ctx: StepContext, level: int, rows: Tensor, offsets: Tensor) ->
             hat[geo.new_pos] = pyr.positions(level, geo.hat_rows, tn)  # -1 on new rows too
             geo.hat = _shift(hat, rows.numel())
     if ctx.mode == "ins_np" or ctx.recorder is not None:
-        shell_mask = (table >= 0) & (pos < 0)
-        if bool(shell_mask.any()):
-            geo.shell = torch.unique(table[shell_mask])
-            pm = pyr.positions(level, rows, pyr.neighbours(level, geo.shell, offsets))
-            geo.np_m, j = (pm >= 0).nonzero(as_tuple=True)
-            geo.np_n = gather(pm.reshape(-1), geo.np_m * pm.shape[1] + j)
+        found = pyr.shell(level, rows, table, pos, offsets)
+        if found is not None:
+            shell_mask, geo.shell, geo.np_m, geo.np_n = found
             geo.pos_np = torch.where(shell_mask, rows.numel() + pyr.positions(level, geo.shell, table), pos)
             if geo.hat is not None:
                 geo.hat_np = _shift(geo.hat, geo.shell.numel())

@@ -155,12 +155,10 @@ class CalibrationRecorder:
         if s is None or s.numel() == 0:
             return None
         table = pyr.neighbours(level, s, offs)
-        shell_mask = (table >= 0) & (pyr.positions(level, s, table) < 0)
-        if not bool(shell_mask.any()):
+        found = pyr.shell(level, s, table, pyr.positions(level, s, table), offs)
+        if found is None:
             return None
-        m = torch.unique(table[shell_mask])
-        pm = pyr.positions(level, s, pyr.neighbours(level, m, offs))
-        m_idx, j = (pm >= 0).nonzero(as_tuple=True)
+        _, m, m_idx, n_idx = found
         pr_n = pyr.positions(level, msg.rows, s)
         if bool((pr_n < 0).any()):
             raise RuntimeError(f"{op.name}: exact residual set does not contain the ins set")
@@ -168,7 +166,7 @@ class CalibrationRecorder:
         zero = torch.zeros((), dtype=msg.delta.dtype, device=msg.delta.device)
         t_m = torch.where((pr_m >= 0)[:, None], msg.delta[pr_m.clamp(min=0)], zero)
         src = op.srcs[0]
-        return _subsample(src.value_prev(ctx, s), msg.delta[pr_n], t_m, m_idx, pm[m_idx, j],
+        return _subsample(src.value_prev(ctx, s), msg.delta[pr_n], t_m, m_idx, n_idx,
                           self.max_sites, self._gen)
 
     def _record_on_policy(self, op, ctx, msg, geo) -> NPSamples | None:
