@@ -111,6 +111,16 @@ def _mask(mask, n: int, device: torch.device) -> Tensor:
     return out
 
 
+def _check_settings(embed_threshold: float, min_size: int, connectivity: int) -> None:
+    """Raise ``ValueError`` naming the first clustering setting out of range."""
+    if connectivity not in (6, 26):
+        raise ValueError(f"connectivity must be 6 or 26, got {connectivity}")
+    if not float(embed_threshold) > 0:
+        raise ValueError(f"embed_threshold must be > 0, got {embed_threshold}")
+    if int(min_size) < 1:
+        raise ValueError(f"min_size must be >= 1, got {min_size}")
+
+
 def cluster_instances(
     coords,
     semantic,
@@ -139,12 +149,7 @@ def cluster_instances(
         :class:`Clusters` with ``instance_ids [N]`` and per-instance ``labels``, ``means``,
         ``sizes``, ``scores``.
     """
-    if connectivity not in (6, 26):
-        raise ValueError(f"connectivity must be 6 or 26, got {connectivity}")
-    if not float(embed_threshold) > 0:
-        raise ValueError(f"embed_threshold must be > 0, got {embed_threshold}")
-    if int(min_size) < 1:
-        raise ValueError(f"min_size must be >= 1, got {min_size}")
+    _check_settings(embed_threshold, min_size, connectivity)
     c = check_coords(as_tensor(coords, "coords"))
     n = c.shape[0]
     device = c.device
@@ -241,12 +246,7 @@ class InstanceClusterer:
         connectivity: int = 26,
         stuff_classes: tuple[int, ...] | list[int] = STUFF_CLASSES,
     ) -> None:
-        if connectivity not in (6, 26):
-            raise ValueError(f"connectivity must be 6 or 26, got {connectivity}")
-        if not float(embed_threshold) > 0:
-            raise ValueError(f"embed_threshold must be > 0, got {embed_threshold}")
-        if int(min_size) < 1:
-            raise ValueError(f"min_size must be >= 1, got {min_size}")
+        _check_settings(embed_threshold, min_size, connectivity)
         self.embed_threshold = float(embed_threshold)
         self.min_size = int(min_size)
         self.connectivity = int(connectivity)
