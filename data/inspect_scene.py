@@ -25,8 +25,8 @@ def contact_sheet(scan_dir: Path, out: Path, n: int = 4, dpi: int = 80) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from insconv.data.labels import colorize
-    from insconv.data.scannet import ScanNetFrames, instance_colors
+    from insconv.data.labels import colorize, instance_colors
+    from insconv.data.scannet import ScanNetFrames
 
     seq = ScanNetFrames(scan_dir)
     if len(seq) == 0:

@@ -110,3 +110,14 @@ def colorize(labels: np.ndarray, ignore_color: tuple[int, int, int] = (0, 0, 0))
     ok = (lab >= 0) & (lab < NUM_CLASSES)
     out[ok] = SCANNET20_COLORS[lab[ok]]
     return out
+
+
+def instance_colors(ids: np.ndarray) -> np.ndarray:
+    """RGB uint8 ``[N, 3]`` per instance id ``[N]``: a hash of the id (the same id keeps its
+    colour across frames and files), channels in 64..255; ids <= 0 (no instance) grey."""
+    ids = np.asarray(ids, dtype=np.int64)
+    h = (ids * 2654435761) & 0xFFFFFFFF
+    rgb = np.stack([(h >> 16) & 255, (h >> 8) & 255, h & 255], axis=-1)
+    rgb = 64 + (rgb * 191) // 255
+    rgb[ids <= 0] = 160
+    return rgb.astype(np.uint8)

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from insconv.data.labels import colorize
+from insconv.data.labels import colorize, instance_colors
+from insconv.data.ply import write_ply
 from insconv.online.pipeline import ScenePrediction
 
 TABLE3_STAGES = (("network", "Network"), ("clustering", "Clust."), ("fusion", "Fusion"), ("semantic", "Sem."))
@@ -37,22 +38,10 @@ def md_table(headers: Sequence[str], rows: Iterable[Sequence[Any]], digits: int 
     return "\n".join(lines) + "\n"
 
 
-def instance_colors(ids: np.ndarray) -> np.ndarray:
-    """Stable pseudo-random RGB uint8 ``[N, 3]`` per instance id ``[N]``; id 0 is grey."""
-    ids = np.asarray(ids, dtype=np.int64)
-    h = (ids * 2654435761) & 0xFFFFFFFF
-    rgb = np.stack([(h >> 16) & 255, (h >> 8) & 255, h & 255], axis=1)
-    rgb = 64 + (rgb * 191) // 255
-    rgb[ids <= 0] = 160
-    return rgb.astype(np.uint8)
-
-
 def write_prediction_plys(pred: ScenePrediction, voxel_size: float, out_dir: Path, name: str) -> list[Path]:
     """``<name>_semantic.ply`` and ``<name>_instance.ply``: voxel centres coloured by the
     predicted class (ScanNet palette) and by instance; vertex properties ``label`` and
     ``instance`` carry the raw predictions."""
-    from insconv.data.scannet import write_ply
-
     xyz = pred.grid.astype(np.float32) * np.float32(voxel_size)
     out = []
     for kind, rgb in (("semantic", colorize(pred.semantic)), ("instance", instance_colors(pred.instance))):

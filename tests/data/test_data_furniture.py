@@ -27,6 +27,7 @@ from insconv.data.labels import (
     THING_CLASSES,
     class_index,
     colorize,
+    instance_colors,
     nyu40_to_scannet20,
     scannet20_to_nyu40,
 )
@@ -95,6 +96,17 @@ def test_labels_nyu40_round_trip_and_colorize():
     assert scannet20_to_nyu40(np.array([IGNORE_INDEX]))[0] == 0
     c = colorize(np.array([[3, IGNORE_INDEX]]))
     assert c.shape == (1, 2, 3) and tuple(c[0, 0]) == tuple(SCANNET20_COLORS[3]) and tuple(c[0, 1]) == (0, 0, 0)
+
+
+def test_instance_colors_stable_per_id():
+    a = instance_colors(np.array([0, 5, 7, 5, -1]))
+    assert a.shape == (5, 3) and a.dtype == np.uint8
+    np.testing.assert_array_equal(a[1], a[3])  # same id, same colour
+    assert tuple(a[0]) == tuple(a[4]) == (160, 160, 160)  # no instance: grey
+    assert tuple(a[1]) != tuple(a[2])
+    assert (a[1:4] >= 64).all()
+    b = instance_colors(np.array([[7, 9]]))  # independent of the other ids present, any shape
+    np.testing.assert_array_equal(b[0, 0], a[2])
 
 
 # ----------------------------------------------------------------------------- properties

@@ -10,7 +10,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from online.onlinekit import SCENE, write_tiny_dataset
 
-from insconv.data.scannet import read_ply, read_scannet_mesh
+from insconv.data.ply import read_ply
+from insconv.data.scannet import read_scannet_mesh
 from insconv.metrics.submission import read_instance_submission, read_semantic_submission
 from insconv.online.runner import SkippedFrameWarning, parse_method
 from insconv.tasks.online import CONF_DIR, pipeline_factory, run
