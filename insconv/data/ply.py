@@ -109,7 +109,10 @@ def _parse_ascii_rows(path: Path, name: str, props: list, rows: list[list[str]])
                     i += 1
                 else:
                     k = int(r[i])
-                    res[p[1]].append(r[i + 1 : i + 1 + k])
+                    values = r[i + 1 : i + 1 + k]
+                    if len(values) != k:
+                        raise ValueError(f"list '{p[1]}' announces {k} values, the row has {len(values)}")
+                    res[p[1]].append(values)
                     i += 1 + k
     except (IndexError, ValueError) as e:
         raise ValueError(f"{path}: element '{name}' has a malformed row ({e})") from None

@@ -117,6 +117,10 @@ def _save_figure(fig, path: Path) -> Path:
     return path
 
 
+CURVE_METRICS = ("miou", "ap50")
+"""Metrics of the run report's accuracy-vs-frames panels."""
+
+
 def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequence[str], path: Path,
                 title: str = "") -> Path:
     """One panel per metric of ``{method: [{frame, <metric>...}]}`` against frames integrated."""
@@ -196,9 +200,9 @@ def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str
     write_json(out_dir / "metrics.json", summary)
     timings = {k: r.timing for k, r in runs.items()}
     curves = {k: r.curve() for k, r in runs.items()}
-    have_curves = any(curves.values())
+    have_curves = any(p.get(m) is not None for pts in curves.values() for p in pts for m in CURVE_METRICS)
     if have_curves:
-        plot_curves(curves, ["miou", "ap50"], out_dir / "curves.png", title)
+        plot_curves(curves, CURVE_METRICS, out_dir / "curves.png", title)
     if any(t.get("frames") for t in timings.values()):
         plot_timing_bars(timings, out_dir / "timing.png", title)
 
@@ -208,10 +212,15 @@ def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str
         scenes = [r.name for r in first.results]
         md.append(f"Scenes ({len(scenes)}): {', '.join(scenes)}.\n")
     md.append("## Final scene\n")
+    labelled = any(r.metrics.get("miou") is not None for r in runs.values())
+    if not labelled:
+        md.append("No ground truth (`online.eval.labels=false`, or no labelled mesh): accuracy is not "
+                  "measured; predictions, timings and drift only.\n")
     md.append(md_table(METRIC_HEADERS, metrics_rows(runs)))
-    md.append("\n## Per-class IoU (%)\n")
-    names = list(first.metrics.get("iou", {})) if first is not None else []
-    md.append(md_table(["class", *runs], [[n, *(r.metrics["iou"].get(n) for r in runs.values())] for n in names]))
+    if labelled:
+        md.append("\n## Per-class IoU (%)\n")
+        names = list(first.metrics.get("iou", {}))
+        md.append(md_table(["class", *runs], [[n, *(r.metrics["iou"].get(n) for r in runs.values())] for n in names]))
     md.append("\n## Stage timings per frame (paper Table 3)\n")
     md.append(md_table(TIMING_HEADERS, timing_rows(timings)))
     if any(r.drift() for r in runs.values()):

@@ -155,6 +155,10 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
     out_dir = output_dir(cfg)
     oc = cfg.online
     seqs = sequences_from_cfg(cfg)
+    no_mesh = [s.name for s in seqs if s.mesh_vertices is None]
+    if oc.outputs.submission and no_mesh:
+        raise ValueError(f"online.outputs.submission=true needs each scene's mesh (scans/<scene>/<scene>_vh_clean_2.ply "
+                         f"under {cfg.data.root}), missing or unreadable for: {', '.join(no_mesh)}")
     voxel = float(oc.reconstruction.voxel_size)
 
     def on_result(res, pipe: OnlinePipeline) -> None:
@@ -168,8 +172,6 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
             write_prediction_plys(res.prediction, voxel, out_dir / "ply" / tag, res.name)
         if oc.outputs.submission:
             seq = next(s for s in seqs if s.name == res.name)
-            if seq.mesh_vertices is None:
-                raise ValueError(f"{res.name}: submission export needs the scene mesh (online.eval.labels)")
             export_submission(res, seq.mesh_vertices, voxel, out_dir / "submission" / tag)
 
     make = pipeline_factory(cfg)

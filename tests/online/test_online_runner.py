@@ -112,6 +112,33 @@ def test_exported_artifact_serves_incremental_and_plain_methods(tmp_path):
     assert drift and all(d["network"]["max_abs"] < 1e-4 for d in drift)
 
 
+def test_unlabelled_scans_give_predictions_without_metrics(tmp_path):
+    root = tmp_path / "ds"
+    scan = write_tiny_dataset(root, n=3)
+    out = tmp_path / "out"
+    summary = run(_cfg(root, out, ["ins_np+unc"], "online.eval.labels=false", "online.outputs.submission=true"))
+    m = summary["methods"]["ins_np+unc"]
+    assert m["metrics"]["miou"] is None and m["metrics"]["ap50"] is None and m["timing"]["frames"] == 3
+    report = (out / "report.md").read_text()
+    assert "No ground truth" in report and "Per-class IoU" not in report
+    assert not (out / "curves.png").exists() and (out / "timing.png").is_file()
+    nv = len(read_scannet_mesh(root / "scans" / SCENE, labels=False).vertices)
+    sem = read_semantic_submission(out / "submission" / "ins_np_unc" / "semantic" / f"{SCENE}.txt", num_vertices=nv)
+    assert sem.shape == (nv,)
+
+    # exported frames without a mesh: predictions still, a submission refused before any work
+    for f in scan.glob("*.ply"):
+        f.unlink()
+    with pytest.raises(ValueError, match=f"needs each scene's mesh .* missing or unreadable for: {SCENE}"):
+        run(_cfg(root, tmp_path / "refused", ["ins_np+unc"], "online.eval.labels=false",
+                 "online.outputs.submission=true"))
+    assert not (tmp_path / "refused").exists()
+    run(_cfg(root, tmp_path / "plain", ["ins_np+unc"], "online.eval.labels=false"))
+    assert (tmp_path / "plain" / "ply" / "ins_np_unc" / f"{SCENE}_semantic.ply").is_file()
+    with pytest.raises(ValueError, match="_vh_clean_2.ply: missing file"):  # ground truth needs the mesh
+        run(_cfg(root, tmp_path / "labels", ["ins_np+unc"]))
+
+
 def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
     root = tmp_path / "ds"
     scan = write_tiny_dataset(root, n=6)
