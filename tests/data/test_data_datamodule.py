@@ -102,3 +102,35 @@ def test_bad_input(tmp_path, cache):
         _dm(cache, completeness={"distribution": "normal"})
     with pytest.raises(ValueError, match="augment"):
         _dm(cache, augment={"scale": [2.0, 1.0]})
+
+
+def test_scannet_config_builds_its_cache_from_a_raw_root(tmp_path):
+    """The real ``data=scannet`` config on a raw ScanNet v2 root: prepare_data caches the scans
+    (mesh points and reconstructions), the split files choose the scenes, a batch comes out."""
+    from data.roomkit import write_tiny_scan
+    from hydra.utils import instantiate
+    from trainkit import compose_train
+
+    raw = tmp_path / "raw"
+    for i, name in enumerate(["scene0000_00", "scene0001_00", "scene0002_00"]):
+        write_tiny_scan(raw, name, seed=i, n=4)
+    (raw / "scannetv2_train.txt").write_text("scene0000_00\nscene0001_00\n")
+    (raw / "scannetv2_val.txt").write_text("scene0002_00\n")
+    cache = tmp_path / "cache"
+    cfg = compose_train([f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/out", "data=scannet",
+                         f"data.raw_root={raw}", f"data.cache_dir={cache}", "data.voxel_size=0.1",
+                         "data.num_workers=0", "data.max_voxels=null"])  # fmt: skip
+    dm = instantiate(cfg.data)
+    with pytest.raises(ValueError, match=r"cache: no cached scenes \(run prepare_data"):
+        dm.split_names()  # nothing cached yet
+    dm.prepare_data()
+    assert sorted(p.name for p in cache.iterdir() if p.is_dir()) == ["scene0000_00", "scene0001_00", "scene0002_00"]
+    assert dm.split_names() == (["scene0000_00", "scene0001_00"], ["scene0002_00"])
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch.names[0] in ("scene0000_00", "scene0001_00") and batch.feats.shape[1] == dm.in_channels
+
+    empty = instantiate(compose_train([f"paths.root_dir={tmp_path}", "data=scannet", "data.raw_root=null",
+                                       f"data.cache_dir={tmp_path}/none"]).data)  # fmt: skip
+    with pytest.raises(ValueError, match="no cached scannet scenes; set data.raw_root"):
+        empty.prepare_data()
