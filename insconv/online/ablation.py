@@ -28,9 +28,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from insconv.json_io import write_json
 from insconv.online.instance_fusion import PAPER_FUSION
 from insconv.online.pipeline import OnlinePipeline
-from insconv.online.report import md_table, plot_curves, plot_timing_bars, write_json
+from insconv.online.report import md_table, plot_curves, plot_timing_bars
 from insconv.online.runner import MethodRun, RunSettings, SequenceInput, parse_method, run_methods
 
 TABLE4 = ("frustum", "ins", "ins_np", "exact")

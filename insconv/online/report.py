@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 
 from insconv.data.labels import colorize, instance_colors
 from insconv.data.ply import write_ply
+from insconv.json_io import write_json
 from insconv.online.pipeline import ScenePrediction
 
 TABLE3_STAGES = (("network", "Network"), ("clustering", "Clust."), ("fusion", "Fusion"), ("semantic", "Sem."))
@@ -53,29 +53,6 @@ def write_prediction_plys(pred: ScenePrediction, voxel_size: float, out_dir: Pat
         }, comments=[f"insconv online prediction ({kind})"])  # fmt: skip
         out.append(path)
     return out
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, float | np.floating):
-        f = float(x)
-        return None if math.isnan(f) or math.isinf(f) else f
-    return x
-
-
-def write_json(path: Path, data: Any) -> Path:
-    """JSON with NaN / inf as null."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(data), indent=2))
-    return path
 
 
 def timing_rows(timings: Mapping[str, Mapping[str, Any]]) -> list[list[Any]]:

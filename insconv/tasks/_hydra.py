@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
@@ -36,28 +34,6 @@ def to_primitive(cfg: DictConfig | Any) -> Any:
     if isinstance(cfg, DictConfig):
         return OmegaConf.to_container(cfg, resolve=True)
     return cfg
-
-
-def json_safe(x: Any) -> Any:
-    """Floats that are NaN / inf become None; tensors and numpy scalars become numbers."""
-    if hasattr(x, "item") and getattr(x, "numel", lambda: 1)() == 1 and not isinstance(x, str):
-        try:
-            x = x.item()
-        except (ValueError, TypeError):
-            pass
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {str(k): json_safe(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [json_safe(v) for v in x]
-    return x
-
-
-def write_json(path: Path, data: dict[str, Any]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(json_safe(data), indent=2, sort_keys=False) + "\n")
-    return path
 
 
 def output_dir(cfg: DictConfig) -> Path:

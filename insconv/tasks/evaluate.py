@@ -21,11 +21,12 @@ from omegaconf import DictConfig
 
 from insconv.data.groups import CachedSource, GroupBuilder, Member
 from insconv.data.labels import SCANNET20_CLASSES, THING_CLASSES
+from insconv.json_io import write_json
 from insconv.lit.checkpoint import load_network
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
 from insconv.models import InsConvNet
 from insconv.sparse import SparseTensor
-from insconv.tasks._hydra import output_dir, write_json
+from insconv.tasks._hydra import output_dir
 
 log = logging.getLogger(__name__)
 

@@ -20,8 +20,9 @@ from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from omegaconf import DictConfig
 
+from insconv.json_io import write_json
 from insconv.lit.callbacks import TorchThreads
-from insconv.tasks._hydra import instantiate_group, output_dir, to_primitive, write_json
+from insconv.tasks._hydra import instantiate_group, output_dir, to_primitive
 
 log = logging.getLogger(__name__)
 
