@@ -139,6 +139,28 @@ def test_unlabelled_scans_give_predictions_without_metrics(tmp_path):
         run(_cfg(root, tmp_path / "labels", ["ins_np+unc"]))
 
 
+def test_training_checkpoint_serves_the_online_methods(tmp_path):
+    """``checkpoint=<ckpt>``: the network read without Lightning, the same outputs as the model."""
+    from online.onlinekit import tiny_model
+
+    model = tiny_model(3)
+    hp = {"in_channels": 3, "m": 4, "levels": 3, "reps": 1, "num_classes": 20, "embed_dim": 4, "lr": 0.01}
+    ckpt = tmp_path / "last.ckpt"
+    torch.save({"state_dict": {f"net.{k}": v for k, v in model.state_dict().items()}, "hyper_parameters": hp}, ckpt)
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=3)
+    cfg = _cfg(root, tmp_path / "out", ["ins_np+unc", "exact", "full"], f"checkpoint={ckpt}",
+               "online.pipeline.drift_every=1")
+    full = pipeline_factory(cfg)(*parse_method("full")).network.model  # the checkpoint, not cfg.model
+    assert all(torch.equal(a, b) for a, b in zip(full.state_dict().values(), model.state_dict().values()))
+    summary = run(cfg)
+    assert all(summary["methods"][k]["timing"]["frames"] == 3 for k in ("ins_np+unc", "exact", "full"))
+    drift = summary["methods"]["exact"]["drift"]
+    assert drift and all(d["network"]["max_abs"] < 1e-4 for d in drift)
+    with pytest.raises(ValueError, match="checkpoint file not found"):
+        run(_cfg(root, tmp_path / "none", ["full"], f"checkpoint={tmp_path / 'missing.ckpt'}"))
+
+
 def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
     root = tmp_path / "ds"
     scan = write_tiny_dataset(root, n=6)
