@@ -174,3 +174,53 @@ def test_bad_incremental_config(artifact):
     _rewrite_checksum(d, FILES["config"])
     with pytest.raises(ArtifactError, match="mode"):
         load(d)
+
+
+def _edit_json(d: Path, name: str, edit) -> None:
+    data = json.loads((d / name).read_text())
+    edit(data)
+    (d / name).write_text(json.dumps(data))
+    if name != FILES["format"]:
+        _rewrite_checksum(d, name)
+
+
+@pytest.mark.parametrize("name, edit, message", [
+    (FILES["format"], lambda f: f.pop("files"), r"format.json: field 'files' \(checksums\) missing"),
+    (FILES["format"], lambda f: f["files"].pop(FILES["weights"]), "format.json: no checksum for required file weights"),
+    (FILES["config"], lambda c: c.pop("dtype"), "config.json: field 'dtype' missing"),
+    (FILES["config"], lambda c: c.update(dtype="bfloat16"), "config.json: dtype 'bfloat16' not one of"),
+    (FILES["config"], lambda c: c.update(incremental="ins_np"), "config.json: field 'incremental' must be a mapping"),
+    (FILES["config"], lambda c: c.update(model=[4, 3]), "model config must be a mapping, got list"),
+    (FILES["config"], lambda c: c["model"].update(width=3), r"model config fields missing \[\], unknown \['width'\]"),
+])  # fmt: skip
+def test_bad_format_and_config_fields_are_named(artifact, name, edit, message):
+    d, _, _ = artifact
+    _edit_json(d, name, edit)
+    with pytest.raises(ArtifactError, match=message):
+        load(d)
+
+
+def test_unreadable_json_and_safetensors(artifact):
+    d, _, _ = artifact
+    nb = (d / FILES["neighbour"]).read_bytes()
+    (d / FILES["neighbour"]).write_bytes(b"not a safetensors file")
+    _rewrite_checksum(d, FILES["neighbour"])
+    with pytest.raises(ArtifactError, match="cannot read safetensors"):
+        load(d)
+    (d / FILES["neighbour"]).write_bytes(nb)
+    _rewrite_checksum(d, FILES["neighbour"])
+    save_file({**load_file(str(d / FILES["neighbour"])), "backbone.stem.scale": torch.zeros(())},
+              str(d / FILES["neighbour"]))
+    _rewrite_checksum(d, FILES["neighbour"])
+    with pytest.raises(ArtifactError, match="unexpected tensor 'backbone.stem.scale'"):
+        load(d)
+    gamma = next(k for k in load_file(str(d / FILES["neighbour"])) if k.endswith(".gamma"))
+    save_file({k: v for k, v in load_file(str(d / FILES["neighbour"])).items()
+               if k != gamma and not k.endswith(".scale")}, str(d / FILES["neighbour"]))  # fmt: skip
+    _rewrite_checksum(d, FILES["neighbour"])
+    with pytest.raises(ArtifactError, match=rf"layer '{gamma[:-6]}' needs weight, bias and gamma, has \['bias', 'weight'\]"):
+        load(d)
+    (d / FILES["config"]).write_text("{not json")
+    _rewrite_checksum(d, FILES["config"])
+    with pytest.raises(ArtifactError, match="config.json"):
+        load(d)
