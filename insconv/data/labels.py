@@ -113,7 +113,7 @@ def colorize(labels: np.ndarray, ignore_color: tuple[int, int, int] = (0, 0, 0))
 
 
 def instance_colors(ids: np.ndarray) -> np.ndarray:
-    """RGB uint8 ``[N, 3]`` per instance id ``[N]``: a hash of the id (the same id keeps its
+    """RGB uint8 ``[..., 3]`` per instance id ``[...]``: a hash of the id (the same id keeps its
     colour across frames and files), channels in 64..255; ids <= 0 (no instance) grey."""
     ids = np.asarray(ids, dtype=np.int64)
     h = (ids * 2654435761) & 0xFFFFFFFF
