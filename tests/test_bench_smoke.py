@@ -1,0 +1,28 @@
+"""The bench/ scripts still run end to end on tiny settings (slow: ~1.5 min in all; not the
+speed targets, which the scripts print and docs/BENCHMARKS.md records)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+TINY_ROOM = ["--voxels", "0.1", "--frames", "6", "--width", "80", "--height", "60", "--threads", "1"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script, args, expect", [
+    ("online.py", [*TINY_ROOM, "--methods", "ins_np+unc", "--full-every", "3"], "| 10 cm | ins_np+unc |"),
+    ("online_levels.py", TINY_ROOM, "| all |"),
+    ("online_long.py", ["--frames", "8", "--voxel", "0.1", "--width", "80", "--height", "60", "--refresh-every", "4",
+                        "--threads", "1"], "before_refresh"),
+    ("fusion_state.py", ["--voxels", "2000", "--new", "50", "--seen", "100", "--frames", "5"], "| 2000 |"),
+    ("train_step.py", ["--quick", "--no-spconv", "--models", "small"], "| small | 5 cm | insconv |"),
+    ("incremental.py", ["--quick", "--threads", "1"], "## Summary"),
+])  # fmt: skip
+def test_bench_script_runs(script, args, expect, tmp_path):
+    res = subprocess.run([sys.executable, str(BENCH / script), *args], capture_output=True, text=True,
+                         timeout=600, cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert expect in res.stdout, res.stdout[-3000:]
