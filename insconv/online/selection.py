@@ -24,27 +24,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from insconv.data.scene import check_intrinsic, check_pose
 from insconv.online._keys import as_tensor
 
 
-def _pose(pose, name: str = "pose") -> Tensor:
-    p = as_tensor(pose, name, torch.float64)
-    if p.shape != (4, 4):
-        raise ValueError(f"{name} must be a 4x4 camera-to-world matrix, got {list(p.shape)}")
-    if not bool(torch.isfinite(p).all()):
-        raise ValueError(f"{name} contains non-finite values")
-    return p
-
-
-def _intrinsic(intrinsic) -> Tensor:
-    k = as_tensor(intrinsic, "intrinsic", torch.float64)
-    if k.shape == (4, 4):
-        k = k[:3, :3]
-    if k.shape != (3, 3):
-        raise ValueError(f"intrinsic must be 3x3 (or 4x4), got {list(k.shape)}")
-    if not bool(torch.isfinite(k).all()) or float(k[0, 0]) <= 0 or float(k[1, 1]) <= 0:
-        raise ValueError("intrinsic must be finite with fx, fy > 0")
-    return k
+def _camera(intrinsic, pose) -> tuple[Tensor, Tensor]:
+    """Checked float64 ``(K [3, 3], camera-to-world [4, 4])`` (see :func:`check_intrinsic` /
+    :func:`check_pose`)."""
+    k = as_tensor(intrinsic, "intrinsic", torch.float64).cpu().numpy()
+    t = as_tensor(pose, "pose", torch.float64).cpu().numpy()
+    return torch.from_numpy(check_intrinsic(k, "project")), torch.from_numpy(check_pose(t, "project"))
 
 
 def voxel_centres(coords, voxel_size: float, origin=(0.0, 0.0, 0.0)) -> Tensor:
@@ -73,7 +62,7 @@ def project(points, intrinsic, pose) -> tuple[Tensor, Tensor]:
     p = as_tensor(points, "points", torch.float64)
     if p.dim() != 2 or p.shape[1] != 3:
         raise ValueError(f"points must have shape [N, 3], got {list(p.shape)}")
-    k, t = _intrinsic(intrinsic), _pose(pose)
+    k, t = _camera(intrinsic, pose)
     cam = (p - t[:3, 3]) @ t[:3, :3]  # R^T (p - c) for every row
     z = cam[:, 2]
     zs = torch.where(z > 1e-9, z, torch.ones_like(z))
