@@ -17,6 +17,7 @@ import numpy as np
 
 from insconv.data.labels import IGNORE_INDEX
 from insconv.data.rooms import RoomMesh
+from insconv.data.scene import check_intrinsic, check_pose
 
 _LIGHTS = (  # (direction towards the light, weight)
     (np.array([0.35, 0.55, 1.0]) / np.linalg.norm([0.35, 0.55, 1.0]), 0.45),
@@ -86,18 +87,6 @@ class SensorNoise:
             raise ValueError("SensorNoise: field 'max_depth' must exceed 'min_depth'")
 
 
-def _check_pose(pose: np.ndarray, what: str = "pose_c2w") -> np.ndarray:
-    p = np.asarray(pose, dtype=np.float64)
-    if p.shape != (4, 4):
-        raise ValueError(f"RoomRenderer.render: argument '{what}' must be 4x4, got shape {list(p.shape)}")
-    if not np.isfinite(p).all():
-        raise ValueError(f"RoomRenderer.render: argument '{what}' has non-finite entries")
-    r = p[:3, :3]
-    if np.abs(r.T @ r - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0:
-        raise ValueError(f"RoomRenderer.render: argument '{what}' rotation is not orthonormal / right-handed")
-    return p
-
-
 def _small_rotation(rvec: np.ndarray) -> np.ndarray:
     th = float(np.linalg.norm(rvec))
     if th < 1e-15:
@@ -122,9 +111,7 @@ class RoomRenderer:
                  noise: SensorNoise | None = None, seed: int = 0):
         import open3d as o3d
 
-        k = np.asarray(intrinsic, dtype=np.float64)
-        if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-            raise ValueError(f"RoomRenderer: argument 'intrinsic' must be a finite 3x3 with fx, fy > 0, got {k.tolist()}")
+        k = check_intrinsic(intrinsic, "RoomRenderer: argument 'intrinsic'")
         if int(width) <= 0 or int(height) <= 0:
             raise ValueError(f"RoomRenderer: image size must be positive, got {width}x{height}")
         v = np.asarray(room.vertices, dtype=np.float32)
@@ -172,7 +159,7 @@ class RoomRenderer:
         (-1 = miss), normal [H,W,3] unit face normals (world), dir_world [H,W,3] the ray
         directions (world; camera-frame z component 1).
         """
-        p = _check_pose(pose_c2w)
+        p = check_pose(pose_c2w, "RoomRenderer.cast: argument 'pose_c2w'")
         if self._k_o3d is not None:
             w2c = np.linalg.inv(p)
             rays = self._scene.create_rays_pinhole(self._k_o3d, self._o3d.core.Tensor(w2c), self.width, self.height)
@@ -202,7 +189,7 @@ class RoomRenderer:
 
     def render(self, pose_c2w: np.ndarray, index: int | None = None) -> RGBDFrame:
         """Render one frame. ``index`` (default: call counter) selects the noise stream."""
-        pose = _check_pose(pose_c2w)
+        pose = check_pose(pose_c2w, "RoomRenderer.render: argument 'pose_c2w'")
         k = self._count if index is None else int(index)
         self._count += 1
         rng = np.random.default_rng([self.seed, k]) if self.noise is not None else None

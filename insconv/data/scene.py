@@ -141,15 +141,18 @@ def check_frame(frame: Frame, width: int, height: int, where: str) -> Frame:
 
 
 def check_pose(pose: Any, where: str) -> np.ndarray:
-    """Return a float64 [4,4] rigid camera-to-world pose or raise ValueError naming `where`."""
+    """Return a float64 [4,4] rigid (rotation + translation, no reflection) camera-to-world pose
+    or raise ValueError naming `where`."""
     p = np.asarray(pose, dtype=np.float64)
     if p.shape != (4, 4):
         raise ValueError(f"{where}: field 'pose' must be 4x4, got shape {list(p.shape)}")
     if not np.isfinite(p).all():
         raise ValueError(f"{where}: field 'pose' contains non-finite values")
     r = p[:3, :3]
-    if not np.allclose(r @ r.T, np.eye(3), atol=1e-3) or not np.allclose(p[3], [0, 0, 0, 1], atol=1e-6):
-        raise ValueError(f"{where}: field 'pose' is not a rigid transform")
+    rigid = np.allclose(r @ r.T, np.eye(3), atol=1e-3) and np.linalg.det(r) > 0
+    if not rigid or not np.allclose(p[3], [0, 0, 0, 1], atol=1e-6):
+        raise ValueError(f"{where}: field 'pose' is not a rigid transform (orthonormal right-handed rotation, "
+                         f"last row 0 0 0 1)")
     return p
 
 

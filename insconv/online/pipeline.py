@@ -43,6 +43,7 @@ import torch
 from torch import Tensor
 
 from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor
+from insconv.data.scene import check_pose
 from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
 from insconv.online.clustering import InstanceClusterer
@@ -562,10 +563,9 @@ class OnlinePipeline:
 
 
 def check_frame_input(depth: np.ndarray, pose: np.ndarray, config: ReconstructionConfig, where: str) -> None:
-    """Raise ``ValueError`` naming ``where`` for a non-finite pose or a frame without valid depth."""
-    p = np.asarray(pose, dtype=np.float64)
-    if p.shape != (4, 4) or not np.isfinite(p).all():
-        raise ValueError(f"{where}: pose is not a finite 4x4 matrix")
+    """Raise ``ValueError`` naming ``where`` for a pose that is not a finite rigid 4x4 transform
+    (:func:`~insconv.data.scene.check_pose`) or a frame without valid depth."""
+    check_pose(pose, where)
     d = np.asarray(depth)
     if d.ndim != 2:
         raise ValueError(f"{where}: depth must be [H, W], got {list(d.shape)}")

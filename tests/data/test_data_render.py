@@ -171,7 +171,7 @@ def test_pose_noise_moves_the_image_and_bad_inputs_raise():
         r.render(np.eye(3))
     bad = np.eye(4)
     bad[0, 0] = 2.0
-    with pytest.raises(ValueError, match="orthonormal"):
+    with pytest.raises(ValueError, match="render: argument .pose_c2w.: field .pose. is not a rigid transform"):
         r.render(bad)
     with pytest.raises(ValueError, match="intrinsic"):
         RoomRenderer(room, np.eye(2), W, H)

@@ -55,6 +55,7 @@ def test_check_frame_sizes_and_types():
     (np.eye(3), r"field 'pose' must be 4x4, got shape \[3, 3\]"),
     (np.full((4, 4), np.inf), "field 'pose' contains non-finite values"),
     (np.diag([2.0, 1.0, 1.0, 1.0]), "field 'pose' is not a rigid transform"),
+    (np.diag([-1.0, 1.0, 1.0, 1.0]), "field 'pose' is not a rigid transform"),  # a reflection
 ])  # fmt: skip
 def test_check_pose(pose, message):
     assert check_pose(np.eye(4), "p").shape == (4, 4)

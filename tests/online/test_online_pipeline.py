@@ -248,8 +248,11 @@ def test_bad_frames_raise_without_touching_state(seq):
         pipe.process(np.zeros_like(fr.depth), fr.color, k, pose, 2, where="tiny frame 2")
     bad = pose.copy()
     bad[0, 3] = math.nan
-    with pytest.raises(ValueError, match="tiny frame 2: pose"):
+    with pytest.raises(ValueError, match="tiny frame 2: field 'pose' contains non-finite values"):
         pipe.process(fr.depth, fr.color, k, bad, 2, where="tiny frame 2")
+    mirrored = pose @ np.diag([-1.0, 1.0, 1.0, 1.0])  # a reflection would fold the TSDF inside out
+    with pytest.raises(ValueError, match="tiny frame 2: field 'pose' is not a rigid transform"):
+        pipe.process(fr.depth, fr.color, k, mirrored, 2, where="tiny frame 2")
     assert len(pipe.scene) == n and pipe.frames == frames and pipe.recon.num_frames == 2
 
 
