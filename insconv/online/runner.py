@@ -2,7 +2,7 @@
 
 :func:`run_sequence` feeds one sequence frame by frame through an
 :class:`~insconv.online.pipeline.OnlinePipeline`: a frame that cannot be read (missing or
-corrupt file, non-finite pose) or has no valid depth is skipped with a
+corrupt file, non-finite or non-rigid pose) or has no valid depth is skipped with a
 :class:`SkippedFrameWarning` naming it and counted. Per-frame metrics (every ``eval_every``
 frames), drift around refreshes, stage timings, input sizes and state memory are recorded;
 the final scene is evaluated at the end. :class:`SceneEvaluator` accumulates scenes for
@@ -40,7 +40,7 @@ from insconv.online.pipeline import (
 
 
 class SkippedFrameWarning(UserWarning):
-    """A frame was skipped (unreadable, non-finite pose, no valid depth)."""
+    """A frame was skipped (unreadable, non-finite or non-rigid pose, no valid depth)."""
 
 
 @dataclass
