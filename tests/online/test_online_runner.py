@@ -161,6 +161,19 @@ def test_training_checkpoint_serves_the_online_methods(tmp_path):
         run(_cfg(root, tmp_path / "none", ["full"], f"checkpoint={tmp_path / 'missing.ckpt'}"))
 
 
+def test_progress_bars_over_frames_and_sequences(tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "ds"
+    scan = write_tiny_dataset(root, n=3)
+    second = shutil.copytree(scan, root / "scans" / "scene0001_00")
+    for f in second.glob(f"{SCENE}*"):
+        f.rename(second / f.name.replace(SCENE, "scene0001_00"))
+    run(_cfg(root, tmp_path / "out", ["ins_np+unc", "full"], "online.outputs.progress=true", "data.split=null"))
+    err = capsys.readouterr().err
+    assert "sequences" in err and "2 methods scene0000_00" in err and "frame" in err
+
+
 def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
     root = tmp_path / "ds"
     scan = write_tiny_dataset(root, n=6)
