@@ -1,4 +1,5 @@
-"""Helpers shared by the task functions: instantiate callback / logger groups, resolve paths."""
+"""Helpers shared by the task functions: instantiate callback / logger groups, resolve paths
+and the compute device."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -43,3 +45,15 @@ def output_dir(cfg: DictConfig) -> Path:
     except Exception as e:  # noqa: BLE001 - the hydra resolver fails outside a Hydra run
         raise ValueError(f"paths.output_dir: cannot resolve ({e}); set it explicitly") from None
     return Path(d)
+
+
+def torch_device(name: str | None) -> torch.device:
+    """The ``device`` setting (None: cpu) as a ``torch.device``; ValueError naming the setting
+    when it is not a device or its backend is not available in this torch build."""
+    try:
+        device = torch.device(name or "cpu")
+    except RuntimeError as e:
+        raise ValueError(f"device={name}: not a torch device ({e})") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={name}: CUDA is not available (torch {torch.__version__}); use device=cpu")
+    return device

@@ -26,7 +26,7 @@ from insconv.lit.checkpoint import load_network
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
 from insconv.models import InsConvNet
 from insconv.sparse import SparseTensor
-from insconv.tasks._hydra import output_dir
+from insconv.tasks._hydra import output_dir, torch_device
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
-    device = torch.device(cfg.get("device") or "cpu")
+    device = torch_device(cfg.get("device"))
     net, hp = load_network(cfg.ckpt_path, map_location="cpu")
     net = net.to(device)
     dm = instantiate(cfg.data)

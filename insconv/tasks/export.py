@@ -49,6 +49,7 @@ from insconv.incremental.sequences import (
 )
 from insconv.incremental.validate import calibrate, full_forward, run_sequence, summarise
 from insconv.models.segmentation import InsConvNet
+from insconv.tasks._hydra import torch_device
 
 log = logging.getLogger(__name__)
 SOURCES = ("room", "reconstructed", "growth")
@@ -245,7 +246,7 @@ def export(cfg: Any) -> dict:
     t_start = time.perf_counter()
 
     model, source = read_network(c["ckpt"], c.get("model"), c.get("net_prefix", "net."))
-    model = model.to(device=torch.device(c.get("device", "cpu")), dtype=dtype).eval()
+    model = model.to(device=torch_device(c.get("device")), dtype=dtype).eval()
     cfg_model = source["config"]
     log.info("exporting %s (%s): %s", source["checkpoint"], source["kind"], cfg_model)
 

@@ -34,6 +34,7 @@ from insconv.online.sources import (
     incremental_from_model,
     load_artifact,
 )
+from insconv.tasks._hydra import torch_device
 
 log = logging.getLogger(__name__)
 CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
@@ -58,7 +59,7 @@ def network_factory(cfg: DictConfig) -> Callable[[str], IncrementalNetwork | Pla
     Plain methods share one plain network; every incremental network is a fresh one (own
     caches, shared weights), so pipelines can run side by side.
     """
-    device = torch.device(cfg.get("device") or "cpu")
+    device = torch_device(cfg.get("device"))
     cache: dict[str, Any] = {}
 
     def make(method: str):

@@ -4,6 +4,7 @@ from importlib.util import find_spec
 from pathlib import Path
 
 import pytest
+import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from trainkit import CONF_DIR, compose_train
@@ -85,3 +86,14 @@ def test_eval_config_composes_and_dispatches_online(tmp_path):
     assert cfg.clustering._target_.endswith("InstanceClusterer") and cfg.data.seed == cfg.seed
     online = compose_train([], config_name="online")  # eval.py --config-name online -> tasks.online.run
     assert online.mode in ("online", "ablation")
+
+
+def test_device_setting_is_checked_before_any_work():
+    from insconv.tasks._hydra import torch_device
+
+    assert torch_device(None) == torch_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="device=tpu9: not a torch device"):
+        torch_device("tpu9")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match=r"device=cuda: CUDA is not available \(torch .*\); use device=cpu"):
+            torch_device("cuda")
