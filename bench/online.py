@@ -226,15 +226,21 @@ def main() -> None:
     print("|" + " --- |" * (2 + len(STAGES)))
     for r in rows:
         print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | " + " | ".join(f"{r['stages'][s]:.1f}" for s in STAGES) + " |")
-    print("\nTargets (ins_np+unc): network >= 10x, joint >= 15x faster than full (paper: 6.5x and 11x).")
+    print("\nTargets (ins_np+unc): network >= 10x, joint >= 15x faster than full (paper: 6.5x and 11x), "
+          "final-scene mIoU within 1 point and AP@50 within 2 points of full (with --artifact).")
     for r in rows:
         ok_n, ok_j = r["full_net"] / r["ins_net"] >= 10, r["full_joint"] / r["ins_joint"] >= 15
-        print(f"- {100 * r['voxel']:.0f} cm {r['label']}: network {'met' if ok_n else 'NOT met'}, "
-              f"joint {'met' if ok_j else 'NOT met'}")
+        line = f"- {100 * r['voxel']:.0f} cm {r['label']}: network {_met(ok_n)}, joint {_met(ok_j)}"
         if "ins_metrics" in r:
             a, b = r["ins_metrics"], r["full_metrics"]
-            print(f"  final scene mIoU {a['miou']:.1f} vs full {b['miou']:.1f}; AP50 {a['ap50']:.1f} vs full "
-                  f"{b['ap50']:.1f}; AP50 any class {a['ap50_any']:.1f} vs full {b['ap50_any']:.1f}")
+            line += (f"; mIoU {_met(a['miou'] >= b['miou'] - 1)} ({a['miou']:.1f} vs full {b['miou']:.1f}), "
+                     f"AP50 {_met(a['ap50'] >= b['ap50'] - 2)} ({a['ap50']:.1f} vs full {b['ap50']:.1f}; "
+                     f"any class {a['ap50_any']:.1f} vs {b['ap50_any']:.1f})")
+        print(line)
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "NOT met"
 
 
 if __name__ == "__main__":

@@ -311,6 +311,10 @@ def read_image(path: Path, field: str) -> np.ndarray:
         raise ValueError(f"{path}: field '{field}' is not a readable image ({e})") from None
 
 
+FRAME_FILES = (("pose", ".txt"), ("depth", ".png"), ("color", ".jpg"))
+"""Per-frame files of an exported scan: folder and extension (``<folder>/<frame id><ext>``)."""
+
+
 def _frame_ids(folder: Path, ext: str) -> list[int]:
     ids = []
     for p in folder.glob(f"*{ext}"):
@@ -354,11 +358,15 @@ class ScanNetFrames(FrameSequence):
             read_matrix(self.dir / "intrinsic" / "intrinsic_depth.txt", field="intrinsic"),
             str(self.dir / "intrinsic" / "intrinsic_depth.txt"),
         )
-        ids = _frame_ids(self.dir / "pose", ".txt")
+        # a frame with any of its files: one that lacks another is reported when read
+        ids = sorted(set().union(*(_frame_ids(self.dir / sub, ext) for sub, ext in FRAME_FILES)))
         self._poses: dict[int, np.ndarray] = {}
         if skip_invalid_poses:
             keep = []
             for i in ids:
+                if not self._pose_path(i).is_file():  # a missing file, not an invalid pose
+                    keep.append(i)
+                    continue
                 m = read_matrix(self._pose_path(i), field="pose")
                 if np.isfinite(m).all():
                     self._poses[i] = m
@@ -377,12 +385,13 @@ class ScanNetFrames(FrameSequence):
                 self.width, self.height = int(info["depthWidth"]), int(info["depthHeight"])
             except ValueError:
                 raise ValueError(f"{info_path}: fields 'depthWidth'/'depthHeight' must be integers") from None
-        elif ids:
-            d = read_image(self._depth_path(ids[0]), "depth")
-            self.height, self.width = d.shape[:2]
         else:
-            self.width = self.height = 0
-        self._has_labels = bool(ids) and (self.dir / "label-filt" / f"{ids[0]}.png").is_file()
+            first = next((i for i in ids if self._depth_path(i).is_file()), None)
+            if first is None:
+                self.width = self.height = 0
+            else:
+                self.height, self.width = read_image(self._depth_path(first), "depth").shape[:2]
+        self._has_labels = bool(ids) and bool(_frame_ids(self.dir / "label-filt", ".png"))
 
     def _pose_path(self, i: int) -> Path:
         return self.dir / "pose" / f"{i}.txt"

@@ -97,6 +97,8 @@ def write_instance_submission(
     out_dir, scene: str, masks, labels, scores, mask_dir: str = "pred_mask"
 ) -> Path:
     """Write an instance submission for one scene; returns the path of ``<scene>.txt``.
+    Masks are listed by decreasing confidence (ties in the given order): the official script
+    visits them in file order, and with this order its AP equals :mod:`insconv.metrics.instance_ap`'s.
 
     Args:
         out_dir: output folder (created).
@@ -126,6 +128,8 @@ def write_instance_submission(
         )
     if not np.isfinite(s).all():
         raise ValueError("scores must be finite")
+    order = np.argsort(-s, kind="stable")
+    m, nyu, s = m[order], nyu[order], s[order]
     out = Path(out_dir)
     (out / mask_dir).mkdir(parents=True, exist_ok=True)
     lines = []

@@ -1,7 +1,9 @@
-"""Files written by online runs: json summary, markdown tables, PNG plots, coloured PLYs."""
+"""Files written by online runs: json summary, per-frame CSV, markdown tables, PNG plots,
+coloured PLYs."""
 
 from __future__ import annotations
 
+import csv
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -12,7 +14,7 @@ import numpy as np
 from insconv.data.labels import colorize, instance_colors
 from insconv.data.ply import write_ply
 from insconv.json_io import write_json
-from insconv.online.pipeline import ScenePrediction
+from insconv.online.pipeline import STAGES, ScenePrediction
 
 TABLE3_STAGES = (("network", "Network"), ("clustering", "Clust."), ("fusion", "Fusion"), ("semantic", "Sem."))
 
@@ -167,14 +169,38 @@ DRIFT_HEADERS = ["method", "scene", "frame", "when", "MSE all (1e-3)", "MSE upda
                  "KL all (1e-3)", "argmax changed (%)"]  # fmt: skip
 
 
+FRAME_COLUMNS = ("method", "scene", "frame", "voxels", "changed", "new", "points", "added", "context",
+                 "dropped", "updated", "instances", "refreshed", *(f"{s}_ms" for s in STAGES), "total_ms")
+"""Columns of ``frames.csv``: counts in voxels (``points``: the network's input), times in ms."""
+
+
+def write_frame_table(runs: Mapping[str, Any], path: Path) -> int:
+    """One CSV row per processed frame of every method and sequence (:data:`FRAME_COLUMNS`);
+    returns the number of rows."""
+    n = 0
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(FRAME_COLUMNS)
+        for label, run in runs.items():
+            for seq in run.results:
+                for r in seq.records:
+                    w.writerow([label, seq.name, r.index, r.num_voxels, r.num_changed, r.num_new, r.num_input,
+                                r.num_added, r.num_context, r.num_dropped, r.num_updated, r.num_instances,
+                                int(r.refreshed), *(f"{1e3 * r.timings.get(s, 0.0):.3f}" for s in STAGES),
+                                f"{1e3 * r.total_time:.3f}"])
+                    n += 1
+    return n
+
+
 def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str, Any] | None = None,
                      title: str = "Online segmentation") -> dict[str, Any]:
-    """Write ``metrics.json``, ``report.md``, ``curves.png`` and ``timing.png`` for method runs
-    (``{label: MethodRun}``); returns the json content."""
+    """Write ``metrics.json``, ``frames.csv``, ``report.md``, ``curves.png`` and ``timing.png``
+    for method runs (``{label: MethodRun}``); returns the json content."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = {"methods": {k: r.summary() for k, r in runs.items()}, "config": config or {}}
     write_json(out_dir / "metrics.json", summary)
+    write_frame_table(runs, out_dir / "frames.csv")
     timings = {k: r.timing for k, r in runs.items()}
     curves = {k: r.curve() for k, r in runs.items()}
     have_curves = any(p.get(m) is not None for pts in curves.values() for p in pts for m in CURVE_METRICS)

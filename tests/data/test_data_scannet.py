@@ -230,9 +230,28 @@ def test_bad_frames(scan):
     pose.write_text("1 0 0\n")
     with pytest.raises(ValueError, match=r"0\.txt: field 'pose' must have 4x4 values"):
         ScanNetFrames(scan).pose(0)
+    (scan / "pose" / "2.txt").unlink()  # a frame whose pose file is missing is listed, and fails when read
+    assert ScanNetFrames(scan).ids == [0, 1, 2]
+    with pytest.raises(ValueError, match=r"pose/2\.txt: missing file"):
+        ScanNetFrames(scan).pose(2)
     (scan / "intrinsic" / "intrinsic_depth.txt").write_text("a b c")
     with pytest.raises(ValueError, match=r"intrinsic_depth\.txt: field 'intrinsic' is not numeric"):
         ScanNetFrames(scan)
+
+
+def test_frames_are_listed_from_every_frame_folder(scan):
+    """A frame with only some of its files is listed (and reported when read), never dropped
+    silently; the size comes from the first frame that has a depth image."""
+    (scan / "pose" / "0.txt").unlink()
+    (scan / "depth" / "0.png").unlink()
+    (scan / f"{scan.name}.txt").unlink(missing_ok=True)
+    fr = ScanNetFrames(scan, skip_invalid_poses=True)
+    assert fr.ids == [0, 1, 2] and (fr.width, fr.height) == (80, 60)
+    with pytest.raises(ValueError, match=r"pose/0\.txt: missing file"):
+        fr.pose(0)
+    with pytest.raises(ValueError, match=r"depth/0\.png: missing file"):
+        fr.frame(0)
+    assert fr.frame(1).depth.shape == (60, 80)
 
 
 def test_bad_frame_labels(scan):

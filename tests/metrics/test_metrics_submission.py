@@ -43,18 +43,19 @@ def test_instance_write_read_back(tmp_path):
     labels = np.array([3, 8, 17, 3])
     scores = np.array([0.9, 0.123456789, 1.0, 0.25])
     path = write_instance_submission(tmp_path, "scene0011_01", masks, labels, scores)
-    assert path.read_text().splitlines() == [
-        "pred_mask/scene0011_01_000.txt 4 0.9",
-        "pred_mask/scene0011_01_001.txt 9 0.123456789",
-        "pred_mask/scene0011_01_002.txt 34 1.0",
-        "pred_mask/scene0011_01_003.txt 4 0.25",
+    assert path.read_text().splitlines() == [  # by decreasing confidence (the official script's visiting order)
+        "pred_mask/scene0011_01_000.txt 34 1.0",
+        "pred_mask/scene0011_01_001.txt 4 0.9",
+        "pred_mask/scene0011_01_002.txt 4 0.25",
+        "pred_mask/scene0011_01_003.txt 9 0.123456789",
     ]
-    assert (tmp_path / "pred_mask" / "scene0011_01_001.txt").read_text() == "0\n0\n0\n1\n0\n1\n1\n0\n"
+    assert (tmp_path / "pred_mask" / "scene0011_01_003.txt").read_text() == "0\n0\n0\n1\n0\n1\n1\n0\n"
+    order = [2, 0, 3, 1]
     m, lab, sc = read_instance_submission(path, num_vertices=8)
-    assert m.dtype == bool and np.array_equal(m, masks)
-    assert np.array_equal(lab, labels) and np.array_equal(sc, scores)
+    assert m.dtype == bool and np.array_equal(m, masks[order])
+    assert np.array_equal(lab, labels[order]) and np.array_equal(sc, scores[order])
     _, nyu, _ = read_instance_submission(path, nyu40=True)
-    assert nyu.tolist() == [4, 9, 34, 4]
+    assert nyu.tolist() == [34, 4, 4, 9]
 
 
 def test_instance_torch_inputs_custom_mask_dir_and_empty(tmp_path):

@@ -74,6 +74,9 @@ def _check_common(pipe, recs):
     assert (pred.gt_instance > 0).any()
     # every voxel got an uncertainty
     assert not np.isnan(pipe.uncertainty).any()
+    if pipe.config.force_majority and pipe.config.method != "blocks":  # one label per instance
+        for k in pred.instance_ids:
+            assert np.unique(pred.semantic[pred.instance == k]).size <= 1, k
     return pred
 
 
@@ -141,6 +144,30 @@ def test_incremental_methods_end_to_end(seq, method, uncertainty):
         for err in r.drift.values():
             assert set(err) == {"all", "updated", "network"}
             assert err["network"]["mse"] >= 0
+
+
+@pytest.mark.parametrize("method", ["ins", "ins_np"])
+def test_refresh_resets_the_drift_of_the_network(seq, method):
+    """Right after a refresh the network's estimate at every site equals a full forward of the
+    scene; just before it the estimate had drifted (the measured error is real, not zero)."""
+    pipe = _pipeline(method, refresh_every=3)
+    pipe.labeler = seq.labeler
+    pipe.reset()
+    refreshes = 0
+    for i in range(len(seq.frames)):
+        fr = seq.frames.frame(i)
+        rec = pipe.process(fr.depth, fr.color, seq.frames.intrinsic, seq.frames.pose(i), i)
+        if not rec.refreshed:
+            continue
+        refreshes += 1
+        est_rows, est = pipe._rows_of(pipe.network.estimate())
+        full, order = pipe.reference.forward(pipe.scene.coords(), pipe.scene.features())
+        pos = torch.full((len(pipe.scene),), -1, dtype=torch.int64)
+        pos[torch.arange(len(pipe.scene))[order]] = torch.arange(order.numel())
+        assert est_rows.numel() == len(pipe.scene)
+        after = float((est.features - full.features[pos[est_rows]]).pow(2).mean())
+        assert after < 1e-12 and rec.drift["before_refresh"]["network"]["mse"] > 100 * after
+    assert refreshes == 2
 
 
 def test_exact_mode_matches_full_forward_every_frame(seq):

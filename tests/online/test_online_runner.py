@@ -1,5 +1,6 @@
 """The online runner: one command over a tiny ScanNet-layout data set, outputs, bad input."""
 
+import csv
 import json
 import math
 from pathlib import Path
@@ -10,9 +11,11 @@ import torch
 from hydra import compose, initialize_config_dir
 from online.onlinekit import SCENE, write_tiny_dataset
 
+from insconv.data.labels import colorize, instance_colors
 from insconv.data.ply import read_ply
 from insconv.data.scannet import read_scannet_mesh
 from insconv.metrics.submission import read_instance_submission, read_semantic_submission
+from insconv.online.report import FRAME_COLUMNS
 from insconv.online.runner import SkippedFrameWarning, parse_method
 from insconv.tasks.online import CONF_DIR, pipeline_factory, run
 
@@ -24,8 +27,9 @@ def _one_thread():
     torch.set_num_threads(1)
 
 
-def _cfg(root: Path, out: Path, methods, *extra: str):
-    overrides = [
+def _overrides(root: Path, out: Path, methods, *extra: str) -> list[str]:
+    """Hydra overrides of a tiny online run (a 3-level m4 network, 10 cm voxels)."""
+    return [
         f"data.root={root}",
         f"out_dir={out}",
         "online.methods=[" + ",".join(methods) + "]",
@@ -40,8 +44,28 @@ def _cfg(root: Path, out: Path, methods, *extra: str):
         "online.outputs.progress=false",
         *extra,
     ]
+
+
+def _cfg(root: Path, out: Path, methods, *extra: str):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(config_name="online", overrides=overrides)
+        return compose(config_name="online", overrides=_overrides(root, out, methods, *extra))
+
+
+def test_eval_entry_point_runs_the_online_pipeline(tmp_path):
+    """``python eval.py --config-name online ...`` as a user types it: the run's files appear."""
+    import subprocess
+    import sys
+
+    root, out = tmp_path / "ds", tmp_path / "out"
+    write_tiny_dataset(root, n=3)
+    cmd = [sys.executable, "eval.py", "--config-name", "online", "threads=1", f"hydra.run.dir={tmp_path / 'hydra'}",
+           *_overrides(root, out, ["ins_np+unc", "full"])]
+    done = subprocess.run(cmd, cwd=Path(CONF_DIR).parent, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    data = json.loads((out / "metrics.json").read_text())
+    assert set(data["methods"]) == {"ins_np+unc", "full"}
+    assert data["methods"]["full"]["timing"]["frames"] == 3
+    assert (out / "report.md").is_file() and (out / "frames.csv").is_file()
 
 
 def test_every_method_in_one_run_writes_all_outputs(tmp_path):
@@ -63,9 +87,11 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
         for key in ("ap", "ap50", "ap25", "ap_any", "ap50_any", "ap25_any"):
             assert key in m["metrics"]
         tag = label.replace("+", "_")
-        for kind in ("semantic", "instance"):
-            ply = read_ply(out / "ply" / tag / f"{SCENE}_{kind}.ply")
-            assert len(ply.elements["vertex"]["x"]) == m["sequences"][0]["memory"][-1]["voxels"]
+        for kind, colors in (("semantic", lambda v: colorize(v["label"])), ("instance", lambda v: instance_colors(v["instance"]))):
+            v = read_ply(out / "ply" / tag / f"{SCENE}_{kind}.ply").elements["vertex"]
+            assert len(v["x"]) == m["sequences"][0]["memory"][-1]["voxels"]
+            rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
+            assert (rgb == colors(v)).all()  # coloured by the predictions the file carries
         frames = sorted((out / "frames" / tag / SCENE).glob("*.npz"))
         assert [f.name for f in frames] == ["000002.npz", "000005.npz"]
         saved = np.load(frames[-1])
@@ -75,6 +101,19 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
         kinds = [d["kind"] for d in data["methods"][label]["drift"]]
         assert kinds == ["before_refresh", "after_refresh", "before_refresh"]
         assert data["methods"][label]["timing"]["refreshes"] == 2
+
+    # every processed frame's counts and stage times, consistent with the summary's means
+    with open(out / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == list(FRAME_COLUMNS)
+    for label in ALL_METHODS:
+        mine = [r for r in rows if r["method"] == label]
+        t = data["methods"][label]["timing"]
+        assert [int(r["frame"]) for r in mine] == list(range(6)) and {r["scene"] for r in mine} == {SCENE}
+        assert np.mean([int(r["points"]) for r in mine]) == pytest.approx(t["points"])
+        net = np.mean([float(r["network_ms"]) + float(r["refresh_ms"]) for r in mine])
+        assert net == pytest.approx(t["network_ms"], abs=1e-2)
+        assert sum(int(r["refreshed"]) for r in mine) == t["refreshes"]
 
     report = (out / "report.md").read_text()
     assert "Table 3" in report and "ins_np+unc" in report and "Skipped frames: 0" in report
@@ -184,6 +223,7 @@ def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
     from PIL import Image
 
     Image.fromarray(np.zeros((60, 80), np.uint16)).save(scan / "depth" / "4.png")  # no valid depth
+    (scan / "pose" / "5.txt").unlink()  # missing pose file
     out = tmp_path / "out"
     with pytest.warns(SkippedFrameWarning) as rec:
         summary = run(_cfg(root, out, ["ins_np+unc", "full"]))
@@ -191,13 +231,14 @@ def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
     assert any("frame 1" in m and "1.png" in m for m in msgs)
     assert any("frame 2" in m and "pose" in m for m in msgs)
     assert any("frame 4" in m and "no valid depth" in m for m in msgs)
+    assert any("frame 5" in m and "5.txt: missing file" in m for m in msgs)
     for label in ("ins_np+unc", "full"):
         m = summary["methods"][label]
-        assert m["skipped"] == 3
+        assert m["skipped"] == 4
         seq = m["sequences"][0]
-        assert [s["frame"] for s in seq["skipped_frames"]] == [1, 2, 4]
-        assert seq["processed"] == 3 and seq["final"]["miou"] is not None
-    assert "Skipped frames: 6" in (out / "report.md").read_text()
+        assert [s["frame"] for s in seq["skipped_frames"]] == [1, 2, 4, 5]
+        assert seq["processed"] == 2 and seq["final"]["miou"] is not None
+    assert "Skipped frames: 8" in (out / "report.md").read_text()
 
 
 def test_stage_settings_of_the_config_reach_the_pipeline(tmp_path):
