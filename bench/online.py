@@ -98,12 +98,16 @@ JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
 """Stages of an incremental frame's joint (semantic + instance) time: all but the TSDF."""
 
 
-def build(args, voxel: float, label: str) -> OnlinePipeline:
+def build(args, voxel: float, label: str, **config) -> OnlinePipeline:
+    """The online pipeline of method ``label`` with the bench options of ``args``, the shipped
+    clustering / fusion settings; ``config``: further :class:`PipelineConfig` fields (default:
+    no drift measurement)."""
     method, unc = parse_method(label)
     net, plain = bench_networks(args, method)
+    config.setdefault("drift_around_refresh", False)
     cfg = PipelineConfig(method=method, uncertainty=unc, theta=args.theta, refresh_every=args.refresh_every,
                          context_radius=args.context_radius, coarse_from=args.coarse_from,
-                         coarse_every=args.coarse_every, drift_around_refresh=False)
+                         coarse_every=args.coarse_every, **config)
     min_size = max(3, int(round(50 * (0.05 / voxel) ** 2)))
     return OnlinePipeline(cfg, IncrementalNetwork(net, reference=plain),
                           ReconstructionConfig(voxel_size=voxel),

@@ -261,6 +261,11 @@ class TSDFReconstructor:
         self.num_frames = 0
         self.num_voxels = 0
 
+    def nbytes(self) -> int:
+        """Bytes of the voxel-block attribute buffers (allocated hash-map capacity: it starts at
+        ``initial_blocks`` blocks and grows on demand)."""
+        return sum(a.nbytes for a in self._views().values())
+
     # -- buffer views (re-fetched after every integration: the hash map may have grown) --
     def _views(self) -> dict[str, np.ndarray]:
         """Attribute buffers as [capacity, R^3] (scalars) or [capacity, R^3, C] arrays."""

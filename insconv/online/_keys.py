@@ -102,6 +102,11 @@ class KeyRows:
     def __len__(self) -> int:
         return self.n
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the key and row tables."""
+        return sum(t.numel() * t.element_size() for t in (*self._main, *self._recent))
+
     def find(self, keys: Tensor) -> Tensor:
         """Row of each key ``[N]`` (int64), -1 where absent."""
         rows = torch.full(keys.shape, -1, dtype=torch.int64)

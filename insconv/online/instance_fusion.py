@@ -178,6 +178,12 @@ class InstanceFusion:
         self._label = GrowBuffer((), torch.int64, "cpu")
         self._alloc(1)
 
+    def nbytes(self) -> int:
+        """Bytes of the state: key table, per-voxel owner / label buffers (allocated capacity)
+        and the per-instance slots."""
+        slots = sum(t.numel() * t.element_size() for t in (self._means, self._hist, self._size, self._alive))
+        return self._rows.nbytes + self._owner.nbytes + self._label.nbytes + slots
+
     def _alloc(self, cap: int) -> None:
         d = self._dim or 0
         self._means = torch.zeros(cap, d, dtype=torch.float32)

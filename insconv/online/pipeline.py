@@ -295,11 +295,16 @@ class OnlinePipeline:
         return self._unc.view
 
     def nbytes(self) -> int:
-        """Bytes of per-voxel state: scene, stored outputs and the incremental network's caches
-        (the fusion states and the TSDF are not counted)."""
+        """Bytes of per-voxel state: scene, stored outputs, the incremental network's caches and
+        the semantic / instance fusion states (the TSDF: :meth:`tsdf_nbytes`)."""
         extra = sum(g.buf.nbytes for g in (self._unc, self._feat, self._logit, self._block_keys) if g is not None)
         net = self.network.nbytes() if self.config.incremental else 0
-        return self.scene.nbytes() + extra + net
+        fusion = self.semantic_fusion.nbytes() + self.instance_fusion.nbytes()
+        return self.scene.nbytes() + extra + net + fusion
+
+    def tsdf_nbytes(self) -> int:
+        """Bytes of the TSDF volume's voxel blocks (allocated capacity)."""
+        return self.recon.nbytes()
 
     # --------------------------------------------------------------- one frame
     def process(self, depth: np.ndarray, color: np.ndarray, intrinsic: np.ndarray, pose: np.ndarray,

@@ -233,11 +233,16 @@ def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str
     md.append(f"\n## Skipped frames: {len(skipped)}\n")
     if skipped:
         md.append(md_table(["method", "scene", "frame", "reason"], skipped))
-    mem = [(k, s.name, s.memory[-1][1], s.memory[-1][2] / max(s.memory[-1][1], 1), s.memory[-1][3] / 2**20)
-           for k, r in runs.items() for s in r.results if s.memory]  # fmt: skip
+    mem = []
+    for k, r in runs.items():
+        for s in r.results:
+            if s.memory:
+                _, voxels, state, tsdf, rss = s.memory[-1]
+                mem.append((k, s.name, voxels, state / max(voxels, 1), tsdf / 2**20, rss / 2**20))
     if mem:
         md.append("\n## State memory at the end\n")
-        md.append(md_table(["method", "scene", "voxels", "state bytes / voxel", "process RSS (MiB)"], mem))
+        md.append(md_table(["method", "scene", "voxels", "state bytes / voxel", "TSDF blocks (MiB)",
+                            "process RSS (MiB)"], mem))
     if have_curves:
         md.append("\n![mIoU / AP50 vs frames](curves.png)\n")
     md.append("\n![stage timings](timing.png)\n")

@@ -199,7 +199,7 @@ class SequenceResult:
     records: list[FrameRecord] = field(default_factory=list)
     skipped: list[dict[str, Any]] = field(default_factory=list)
     curve: list[dict[str, Any]] = field(default_factory=list)  # per-frame metrics
-    memory: list[tuple[int, int, int, int]] = field(default_factory=list)  # frame, voxels, state bytes, RSS
+    memory: list[tuple[int, int, int, int, int]] = field(default_factory=list)  # frame, voxels, state / TSDF bytes, RSS
     final: dict[str, Any] = field(default_factory=dict)
     prediction: ScenePrediction | None = None
     wall_seconds: float = 0.0
@@ -229,7 +229,7 @@ class SequenceResult:
             "timing": self.timing(),
             "curve": self.curve,
             "drift": self.drift(),
-            "memory": [{"frame": f, "voxels": v, "bytes": b, "rss": r} for f, v, b, r in self.memory],
+            "memory": [{"frame": f, "voxels": v, "bytes": b, "tsdf_bytes": t, "rss": r} for f, v, b, t, r in self.memory],
             "wall_seconds": self.wall_seconds,
             "unpredicted_voxels": 0 if self.prediction is None else self.prediction.num_unpredicted,
         }
@@ -345,7 +345,7 @@ def _record(res: SequenceResult, rec: FrameRecord, pipe: OnlinePipeline, st: Run
     """Append a frame's record; per-frame metrics / prediction files when due."""
     res.records.append(rec)
     k = pipe.frames
-    res.memory.append((i, rec.num_voxels, pipe.nbytes(), rss_bytes()))
+    res.memory.append((i, rec.num_voxels, pipe.nbytes(), pipe.tsdf_nbytes(), rss_bytes()))
     due_eval = bool(k and st.eval_every and k % st.eval_every == 0)
     due_save = bool(k and st.save_every and k % st.save_every == 0 and st.out_dir is not None)
     if not (due_eval or due_save):

@@ -65,6 +65,10 @@ class SemanticFusion:
     def __len__(self) -> int:
         return len(self._rows)
 
+    def nbytes(self) -> int:
+        """Bytes of the state: key table and per-voxel buffers (allocated capacity)."""
+        return self._rows.nbytes + self._state.nbytes + self._weight.nbytes
+
     def keys(self) -> Tensor:
         """Sorted int64 keys ``[M]`` of every fused voxel."""
         return self._rows.sorted()[0].clone()

@@ -290,8 +290,12 @@ def test_state_memory_grows_only_with_voxels(seq):
     sizes = []
     for i in range(4):  # the same view again: no new voxels
         r = pipe.process(fr.depth, fr.color, seq.frames.intrinsic, pose, 3 + i)
-        sizes.append((r.num_voxels, pipe.nbytes()))
+        sizes.append((r.num_voxels, pipe.nbytes(), pipe.tsdf_nbytes()))
     assert len({s for s in sizes}) == 1
+    # the count covers the fusion states too (they hold a row per fused voxel)
+    fusion = pipe.semantic_fusion.nbytes() + pipe.instance_fusion.nbytes()
+    assert len(pipe.semantic_fusion) == sizes[0][0] and fusion >= 21 * 4 * sizes[0][0]
+    assert pipe.nbytes() >= pipe.scene.nbytes() + pipe.network.nbytes() + fusion
 
 
 class _NoSchedule:

@@ -92,6 +92,8 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
             assert len(v["x"]) == m["sequences"][0]["memory"][-1]["voxels"]
             rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
             assert (rgb == colors(v)).all()  # coloured by the predictions the file carries
+        mem = m["sequences"][0]["memory"][-1]
+        assert mem["bytes"] > 0 and mem["tsdf_bytes"] > 0 and mem["rss"] > mem["bytes"]
         frames = sorted((out / "frames" / tag / SCENE).glob("*.npz"))
         assert [f.name for f in frames] == ["000002.npz", "000005.npz"]
         saved = np.load(frames[-1])
