@@ -18,7 +18,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,6 +161,16 @@ class SceneEvaluator:
             "ap_per_class": {v["name"]: {k: pct(v[k]) for k in ("ap", "ap50", "ap25")}
                              for v in a["per_class"].values()},
         }
+
+
+CURVE_SCALARS = ("miou", "macc", "ap", "ap50", "ap25")
+"""Scalar metrics of a per-frame curve point (each point also has the per-class ``iou``)."""
+
+
+def _mean_defined(values: Iterable[float | None]) -> float | None:
+    """Mean of the values that are not None (None when there are none)."""
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
 
 
 def evaluate_prediction(pred: ScenePrediction, min_region_size: int = 10) -> dict[str, Any]:
@@ -354,7 +364,7 @@ def _record(res: SequenceResult, rec: FrameRecord, pipe: OnlinePipeline, st: Run
     if due_eval:
         m = evaluate_prediction(pred, st.min_region_size)
         res.curve.append({"frame": i, "processed": k, "voxels": rec.num_voxels,
-                          **{key: m[key] for key in ("miou", "macc", "ap", "ap50", "ap25")}})
+                          **{key: m[key] for key in (*CURVE_SCALARS, "iou")}})
     if due_save:
         tag = res.method.replace("+", "_")
         save_frame_prediction(Path(st.out_dir) / "frames" / tag / res.name / f"{i:06d}.npz", pred, i)
@@ -418,7 +428,8 @@ class MethodRun:
     skipped: int
 
     def curve(self) -> list[dict[str, Any]]:
-        """Per-frame metrics averaged over sequences at equal processed-frame counts."""
+        """Per-frame metrics averaged over sequences at equal processed-frame counts (per-class
+        IoU over the sequences where the class is defined)."""
         by_k: dict[int, list[dict[str, Any]]] = {}
         for r in self.results:
             for p in r.curve:
@@ -427,9 +438,10 @@ class MethodRun:
         for k in sorted(by_k):
             pts = by_k[k]
             row: dict[str, Any] = {"frame": k - 1, "processed": k, "sequences": len(pts)}
-            for m in ("miou", "macc", "ap", "ap50", "ap25"):
-                vals = [p[m] for p in pts if p.get(m) is not None]
-                row[m] = float(np.mean(vals)) if vals else None
+            for m in CURVE_SCALARS:
+                row[m] = _mean_defined(p.get(m) for p in pts)
+            names = dict.fromkeys(n for p in pts for n in p.get("iou", {}))
+            row["iou"] = {n: _mean_defined(p.get("iou", {}).get(n) for p in pts) for n in names}
             out.append(row)
         return out
 

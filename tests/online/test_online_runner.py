@@ -15,7 +15,7 @@ from insconv.data.labels import colorize, instance_colors
 from insconv.data.ply import read_ply
 from insconv.data.scannet import read_scannet_mesh
 from insconv.metrics.submission import read_instance_submission, read_semantic_submission
-from insconv.online.report import FRAME_COLUMNS
+from insconv.online.report import FRAME_COLUMNS, fmt
 from insconv.online.runner import SkippedFrameWarning, parse_method
 from insconv.tasks.online import CONF_DIR, pipeline_factory, run
 
@@ -84,6 +84,8 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
         assert m["timing"]["frames"] == 6 and m["timing"]["fps"] > 0
         assert m["skipped"] == 0
         assert [p["processed"] for p in m["curve"]] == [2, 4, 6]
+        iou = m["curve"][-1]["iou"]  # per-class IoU per frame; the last point is the final scene
+        assert set(iou) == set(m["metrics"]["iou"]) and iou["wall"] == pytest.approx(m["metrics"]["iou"]["wall"])
         for key in ("ap", "ap50", "ap25", "ap_any", "ap50_any", "ap25_any"):
             assert key in m["metrics"]
         tag = label.replace("+", "_")
@@ -301,6 +303,19 @@ def test_ablation_writes_results_with_all_tables(tmp_path):
     for heading in ("Table 4", "Table 5", "Table 6", "Table 7", "Beyond the paper", "Accuracy vs frames integrated"):
         assert heading in text
     assert "Not run" not in text
+    # the tables carry the runs' numbers
+    def table(heading: str) -> dict[str, list[str]]:
+        """Rows of the table under ``heading``: first cell -> the other cells."""
+        section = text.split(f"## {heading}")[1].split("\n## ")[0]
+        return {c[0]: c[1:] for c in (ln.strip(" |").split(" | ") for ln in section.splitlines() if ln.startswith("| "))}
+
+    table4 = table("Table 4")
+    for label, name in (("frustum", "w/o INS-Conv (frustum)"), ("ins_np", "INS-Conv + neighbor prop. (ins_np)"),
+                        ("exact", "full propagation (exact)"), ("full", "full forward every frame (full)")):
+        m = summary["main"][label]["metrics"]
+        assert table4[name] == [fmt(m[k]) for k in ("miou", "ap50", "ap", "ap25")], label
+    t = summary["main"]["ins_np+unc"]["timing"]
+    assert table("Table 7")["ours"][2:] == [fmt(t["network_ms"]), fmt(t["points"])]
     assert (results.parent / "figures" / "online_curves.png").stat().st_size > 0
     assert (results.parent / "figures" / "online_timing.png").stat().st_size > 0
     assert json.loads((tmp_path / "out" / "ablation.json").read_text())["table5"]
