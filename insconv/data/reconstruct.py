@@ -264,7 +264,7 @@ class TSDFReconstructor:
     def nbytes(self) -> int:
         """Bytes of the voxel-block attribute buffers (allocated hash-map capacity: it starts at
         ``initial_blocks`` blocks and grows on demand)."""
-        return sum(a.nbytes for a in self._views().values())
+        return sum(self._vbg.attribute(name).numpy().nbytes for name in self._ATTRS)
 
     # -- buffer views (re-fetched after every integration: the hash map may have grown) --
     def _views(self) -> dict[str, np.ndarray]:

@@ -174,10 +174,8 @@ FRAME_COLUMNS = ("method", "scene", "frame", "voxels", "changed", "new", "points
 """Columns of ``frames.csv``: counts in voxels (``points``: the network's input), times in ms."""
 
 
-def write_frame_table(runs: Mapping[str, Any], path: Path) -> int:
-    """One CSV row per processed frame of every method and sequence (:data:`FRAME_COLUMNS`);
-    returns the number of rows."""
-    n = 0
+def write_frame_table(runs: Mapping[str, Any], path: Path) -> None:
+    """One CSV row per processed frame of every method and sequence (:data:`FRAME_COLUMNS`)."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(FRAME_COLUMNS)
@@ -188,8 +186,6 @@ def write_frame_table(runs: Mapping[str, Any], path: Path) -> int:
                                 r.num_added, r.num_context, r.num_dropped, r.num_updated, r.num_instances,
                                 int(r.refreshed), *(f"{1e3 * r.timings.get(s, 0.0):.3f}" for s in STAGES),
                                 f"{1e3 * r.total_time:.3f}"])
-                    n += 1
-    return n
 
 
 def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str, Any] | None = None,
