@@ -6,10 +6,11 @@ copy of the network: once plainly (the step time), once with a timer around ever
 Per UNet level: scene sites, SSC layers and the bytes of their weights, the mean residual
 rows an SSC reads, milliseconds per step in the SSC matmuls (``table_conv``), in the rest of
 the SSCs (geometry, neighbour estimate, stored-value reads), in the strided / transposed convs
-(their matmuls included) and in the pointwise layers; and the bandwidth at which the SSC matmuls would read every SSC
-weight of the level once per step. Next to it the machine's read bandwidth (one matrix-vector
-product over 64 MB, the fastest way to stream a weight): where the two are close, a level is
-bound by reading its weights, not by Python or by the residual set's size.
+(their matmuls included) and in the pointwise layers. Then the useful work of every conv's
+matmuls (multiply-adds of its pairs, bytes of its non-empty weight slices) and the floor it
+sets: each call at the machine's large-GEMM rate (one 2048^3 ``mm``) or at its read bandwidth
+(one matrix-vector product over 64 MB, the fastest way to stream a weight), whichever bounds
+it; the step time with the matmuls at that floor and the rest as measured closes the table.
 
     .venv/bin/python bench/online_levels.py --artifact artifacts/m32 --voxels 0.05
     .venv/bin/python bench/online_levels.py --artifact artifacts/m32 --voxels 0.02 --context-radius 0
@@ -45,11 +46,17 @@ OP_GROUPS = {
 class LayerTimers:
     """Wall time per (group, level) of the INS layers and of the ``table_conv`` calls inside
     them (``matmul:<group>``), and the residual rows every SSC call reads; installed on the
-    layer classes while active."""
+    layer classes while active. With ``count_work`` (a pass of its own: counting costs time)
+    the useful work of every ``table_conv`` call per level instead: multiply-adds of its pairs
+    and the bytes of the weight slices of its non-empty offsets (``work[level] = [flops,
+    bytes, floor seconds]``, the floor of a call at ``gemm_rate`` FLOP/s and ``bandwidth``
+    bytes/s, whichever bounds it)."""
 
-    def __init__(self) -> None:
+    def __init__(self, count_work: bool = False, gemm_rate: float = 0.0, bandwidth: float = 0.0) -> None:
         self.seconds: dict[tuple[str, int], float] = collections.defaultdict(float)
         self.ssc_rows: dict[int, list[int]] = collections.defaultdict(list)
+        self.work: dict[int, list[float]] = collections.defaultdict(lambda: [0.0, 0.0, 0.0])
+        self._count = (gemm_rate, bandwidth) if count_work else None
         self._stack: list[tuple[str, int]] = []
         self._saved: list[tuple[object, str, object]] = []
 
@@ -76,17 +83,30 @@ class LayerTimers:
         self._wrap(layers.IncPointwise, "after_bn", "pointwise")
         orig_conv = layers.table_conv
 
-        def timed_conv(*args, **kwargs):
+        def timed_conv(z, weight, tables, *args, **kwargs):
             t0 = time.perf_counter()
             try:
-                return orig_conv(*args, **kwargs)
+                return orig_conv(z, weight, tables, *args, **kwargs)
             finally:
                 group, level = self._stack[-1] if self._stack else ("none", -1)
                 self.seconds[(f"matmul:{group}", level)] += time.perf_counter() - t0
+                if self._count is not None:
+                    self._add_work(level, z, weight, tables)
 
         self._saved.append((layers, "table_conv", orig_conv))
         layers.table_conv = timed_conv
         return self
+
+    def _add_work(self, level: int, z: torch.Tensor, weight, tables: list[torch.Tensor]) -> None:
+        w = weight.weight if isinstance(weight, layers.ConvWeight) else weight
+        per_offset = sum((t >= 0).sum(0) for t in tables)
+        flops = 2.0 * float(per_offset.sum()) * w.shape[1] * w.shape[2]
+        nbytes = float(per_offset.count_nonzero()) * w.shape[1] * w.shape[2] * z.element_size()
+        rate, bandwidth = self._count
+        work = self.work[level]
+        work[0] += flops
+        work[1] += nbytes
+        work[2] += max(flops / rate, nbytes / bandwidth)
 
     def __exit__(self, *exc) -> None:
         for owner, attr, orig in reversed(self._saved):
@@ -141,6 +161,18 @@ def read_bandwidth(mbytes: int = 64, repeats: int = 5) -> float:
     return a.numel() * 4 / best / 1e9
 
 
+def gemm_rate(n: int = 2048, repeats: int = 3) -> float:
+    """FLOP/s of one large float32 ``mm`` (``n x n`` by ``n x n``, best of repeats): the
+    machine's best GEMM rate, an upper bound for the small GEMMs of a step."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * n**3 / best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--voxels", type=float, default=0.05)
@@ -161,7 +193,10 @@ def main() -> None:
     with timers:
         timed = replay(net, calls)
     steps = len(timed)
-    bw = read_bandwidth()
+    bw, rate = read_bandwidth(), gemm_rate()
+    work = LayerTimers(count_work=True, gemm_rate=rate, bandwidth=bw * 1e9)
+    with work:
+        replay(net, calls)
 
     sites = net.pyr.sizes()
     weights = collections.defaultdict(int)
@@ -177,29 +212,37 @@ def main() -> None:
           f"context radius {args.context_radius}, coarse lag {pipe.network.net.coarse_lag} (from, every), "
           f"refresh every {args.refresh_every}")
     print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
-          f"load average {os.getloadavg()[0]:.1f}; read bandwidth (matrix-vector, 64 MB) {bw:.1f} GB/s\n")
+          f"load average {os.getloadavg()[0]:.1f}; read bandwidth (matrix-vector, 64 MB) {bw:.1f} GB/s, "
+          f"GEMM rate (2048^3 mm) {rate / 1e9:.0f} GFLOP/s\n")
     print(f"{steps} steps: {1e3 * np.mean(plain):.1f} ms per step (median {1e3 * np.median(plain):.1f}), "
           f"{1e3 * np.mean(timed):.1f} ms with the layer timers\n")
     print("| level | scene sites | SSC layers | SSC weights MB | SSC rows | SSC matmul ms | SSC rest ms "
-          "| down/up ms | pointwise ms | other ms | weight read GB/s |")
-    print("|" + " --- |" * 11)
+          "| down/up ms | pointwise ms | other ms | conv GFLOP | weights read MB | conv matmul ms | GEMM floor ms |")
+    print("|" + " --- |" * 14)
     total = collections.defaultdict(float)
     for lvl in range(net.num_levels):
         matmul = ms.get(("matmul:ssc", lvl), 0.0)
+        flops, nbytes, floor = (v / steps for v in work.work[lvl])
         row = {
             "matmul": matmul, "rest": ms.get(("ssc", lvl), 0.0) - matmul,
             "down/up": ms.get(("down/up", lvl), 0.0), "pointwise": ms.get(("pointwise", lvl), 0.0),
-            "other": ms.get(("other", lvl), 0.0),
+            "other": ms.get(("other", lvl), 0.0), "flops": flops, "bytes": nbytes,
+            "conv matmul": matmul + ms.get(("matmul:down/up", lvl), 0.0), "floor": 1e3 * floor,
         }  # fmt: skip
         for key, v in row.items():
             total[key] += v
         rows = np.mean(timers.ssc_rows[lvl]) if timers.ssc_rows[lvl] else 0.0
-        gbs = weights[lvl] / (matmul / 1e3) / 1e9 if matmul > 0 else float("nan")
         print(f"| {lvl} | {sites[lvl]} | {count[lvl]} | {weights[lvl] / 1e6:.1f} | {rows:.0f} | {row['matmul']:.2f} | "
-              f"{row['rest']:.2f} | {row['down/up']:.2f} | {row['pointwise']:.2f} | {row['other']:.2f} | {gbs:.1f} |")
+              f"{row['rest']:.2f} | {row['down/up']:.2f} | {row['pointwise']:.2f} | {row['other']:.2f} | "
+              f"{flops / 1e9:.3f} | {nbytes / 1e6:.1f} | {row['conv matmul']:.2f} | {row['floor']:.2f} |")
     print(f"| all | {sites[0]} | {sum(count.values())} | {sum(weights.values()) / 1e6:.1f} | | {total['matmul']:.2f} | "
-          f"{total['rest']:.2f} | {total['down/up']:.2f} | {total['pointwise']:.2f} | {total['other']:.2f} | |")
-
+          f"{total['rest']:.2f} | {total['down/up']:.2f} | {total['pointwise']:.2f} | {total['other']:.2f} | "
+          f"{total['flops'] / 1e9:.3f} | {total['bytes'] / 1e6:.1f} | {total['conv matmul']:.2f} | {total['floor']:.2f} |")
+    step = 1e3 * np.mean(plain)
+    print(f"\nPer step, amortised. GEMM floor: every conv's useful multiply-adds at the GEMM rate or its "
+          f"non-empty weight slices at the read bandwidth, whichever bounds the call. With the conv matmuls at "
+          f"their floor and everything else as measured a step would take "
+          f"{step - total['conv matmul'] + total['floor']:.1f} ms (measured {step:.1f}).")
 
 if __name__ == "__main__":
     main()

@@ -14,7 +14,7 @@ TINY_ROOM = ["--voxels", "0.1", "--frames", "6", "--width", "80", "--height", "6
 @pytest.mark.slow
 @pytest.mark.parametrize("script, args, expect", [
     ("online.py", [*TINY_ROOM, "--methods", "ins_np+unc", "--full-every", "3"], "| 10 cm | ins_np+unc |"),
-    ("online_levels.py", TINY_ROOM, "| all |"),
+    ("online_levels.py", TINY_ROOM, "With the conv matmuls at their floor"),
     ("online_long.py", ["--frames", "8", "--voxel", "0.1", "--width", "80", "--height", "60", "--refresh-every", "4",
                         "--threads", "1"], "before_refresh"),
     ("fusion_state.py", ["--voxels", "2000", "--new", "50", "--seen", "100", "--frames", "5"], "| 2000 |"),
