@@ -17,6 +17,7 @@ TINY_ROOM = ["--voxels", "0.1", "--frames", "6", "--width", "80", "--height", "6
     ("online_levels.py", TINY_ROOM, "With the conv matmuls at their floor"),
     ("online_long.py", ["--frames", "8", "--voxel", "0.1", "--width", "80", "--height", "60", "--refresh-every", "4",
                         "--threads", "1"], "before_refresh"),
+    ("gemm_shapes.py", ["--rows", "40", "3", "--cold-mb", "4", "--repeats", "1"], "| 1 | 64 | 3 |"),
     ("fusion_state.py", ["--voxels", "2000", "--new", "50", "--seen", "100", "--frames", "5"], "| 2000 |"),
     ("train_step.py", ["--quick", "--no-spconv", "--models", "small"], "| small | 5 cm | insconv |"),
     ("incremental.py", ["--quick", "--threads", "1"], "## Summary"),
