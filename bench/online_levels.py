@@ -99,9 +99,9 @@ class LayerTimers:
 
     def _add_work(self, level: int, z: torch.Tensor, weight, tables: list[torch.Tensor]) -> None:
         w = weight.weight if isinstance(weight, layers.ConvWeight) else weight
-        per_offset = sum((t >= 0).sum(0) for t in tables)
-        flops = 2.0 * float(per_offset.sum()) * w.shape[1] * w.shape[2]
-        nbytes = float(per_offset.count_nonzero()) * w.shape[1] * w.shape[2] * z.element_size()
+        n_pairs, n_offsets = layers._pair_counts(tables)
+        flops = 2.0 * n_pairs * w.shape[1] * w.shape[2]
+        nbytes = float(n_offsets) * w.shape[1] * w.shape[2] * z.element_size()
         rate, bandwidth = self._count
         work = self.work[level]
         work[0] += flops
