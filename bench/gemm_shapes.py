@@ -21,25 +21,18 @@ Default rows per level: the mean SSC rows of the 5 cm bench room with the traine
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
-from online_levels import gemm_rate, read_bandwidth
+from online_levels import best_time, gemm_rate, read_bandwidth
 
 KERNEL_VOLUME = 27
 
 
 def best_seconds(fn: Callable[[object], object], items: list, repeats: int) -> float:
     """Best over ``repeats`` of one pass of ``fn`` over all ``items``, per item."""
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for item in items:
-            fn(item)
-        best = min(best, time.perf_counter() - t0)
-    return best / len(items)
+    return best_time(lambda: [fn(item) for item in items], repeats) / len(items)
 
 
 def packed_routines(weights_t: list[torch.Tensor], rows: int) -> dict[str, tuple[Callable, list] | None]:
