@@ -6,6 +6,7 @@ defaults:
   - _self_
   - data: synthetic
   - paths: default
+  - instances: default
   - hydra: default
 
 task_name: eval
@@ -17,9 +18,3 @@ levels: []               # also evaluate the partial reconstructions at these co
 device: cpu              # cpu | cuda
 threads: null
 max_scenes: null         # evaluate at most this many scenes
-clustering:
-  _target_: insconv.online.clustering.InstanceClusterer
-  embed_threshold: 0.5
-  min_size: 10
-  connectivity: 26
-min_region_size: 10      # smallest evaluated instance (voxels; ScanNet uses 100 mesh vertices)

@@ -15,6 +15,7 @@ defaults:
   - logger: wandb
   - trainer: cpu
   - paths: default
+  - instances: default
   - hydra: default
   - experiment: null
   - hparams_search: null

@@ -1,6 +1,7 @@
 """The bench/ scripts still run end to end on tiny settings (slow: ~1.5 min in all; not the
 speed targets, which the scripts print and docs/BENCHMARKS.md records)."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -27,3 +28,15 @@ def test_bench_script_runs(script, args, expect, tmp_path):
                          timeout=600, cwd=tmp_path)  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     assert expect in res.stdout, res.stdout[-3000:]
+
+
+def test_hand_feature_baseline_runs(tiny_cache_dir, tmp_path):
+    out = tmp_path / "baseline.json"
+    res = subprocess.run([sys.executable, str(BENCH / "hand_features.py"), "--cache", str(tiny_cache_dir),
+                          "--split-dir", str(tiny_cache_dir), "--samples", "3000", "--iters", "5", "--seeds", "0", "1",
+                          "--json", str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "hand-feature baseline: val mIoU" in res.stdout and "| 1 |" in res.stdout, res.stdout[-3000:]
+    runs = json.loads(out.read_text())["runs"]
+    assert [r["seed"] for r in runs] == [0, 1]
+    assert all(0.3 < r["train"]["miou"] <= 1.0 and 0.0 <= r["val"]["miou"] <= 1.0 for r in runs)

@@ -23,3 +23,7 @@ last_checkpoint:
   every_n_epochs: 1
   save_on_train_epoch_end: true
   enable_version_counter: false
+# a log line per validation, metrics_history.csv and learning_curves.png in the run directory
+learning_curves:
+  _target_: insconv.lit.callbacks.LearningCurves
+  dirpath: ${paths.output_dir}

@@ -13,4 +13,5 @@ consistency_delta_v: 0.1
 uncertainty_threshold: 0.8
 uncertainty_pos_weight: null
 class_weights: null
+class_balance: 0.0      # > 0: CE weights (median_f / f_c)^p from the training split's voxel counts (null class_weights)
 detach_complete: false   # true: Eq. 9 targets detached; drifts the embeddings (see insconv/losses/consistency.py)

@@ -13,5 +13,9 @@ levels: 5
 reps: 1
 num_classes: 20
 embed_dim: 8
+bn_recalibration: 32      # BatchNorm statistics recomputed from the epoch's last 32 groups before validation
 optimizer:
   lr: 0.01
+# validation instance AP: conf/instances (absent where a task composes a model alone, e.g. export)
+clustering: ${oc.select:clustering,null}
+min_region_size: ${oc.select:min_region_size,10}

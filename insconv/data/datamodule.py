@@ -17,12 +17,14 @@ import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader
 
 from insconv.data.collate import collate_groups
 from insconv.data.dataset import GroupDataset, GroupSampler
 from insconv.data.groups import CachedSource, CompletenessSampler, GroupBuilder
+from insconv.data.labels import NUM_CLASSES
 from insconv.data.transforms import AugmentConfig
 
 DATASETS = ("synthetic", "scannet", "scenenn")
@@ -225,6 +227,17 @@ class InsConvDataModule(LightningDataModule):
         self.train_set = GroupDataset([CachedSource(root, n) for n in train], self.builder, train=True, seed=self.seed)
         self.val_set = GroupDataset([CachedSource(root, n) for n in val], self.val_builder, train=False,
                                     seed=self.seed, levels=self.val_levels)  # fmt: skip
+
+    def class_counts(self, num_classes: int = NUM_CLASSES) -> list[int]:
+        """Labelled voxels per class ``[num_classes]`` over the training split's complete scenes."""
+        if self.train_set is None:
+            self.setup("fit")
+        counts = np.zeros(num_classes, np.int64)
+        for src in self.train_set.sources:
+            y = src.complete().semantic
+            y = y[(y >= 0) & (y < num_classes)]
+            counts += np.bincount(y, minlength=num_classes)
+        return counts.tolist()
 
     # ------------------------------------------------------------------ loaders
     def _world(self) -> tuple[int, int]:

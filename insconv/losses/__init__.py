@@ -6,7 +6,7 @@ from insconv.losses.discriminative import (
     DiscriminativeTerms,
     discriminative_loss,
 )
-from insconv.losses.semantic import SemanticLoss, semantic_loss
+from insconv.losses.semantic import SemanticLoss, balanced_class_weights, semantic_loss
 from insconv.losses.total import InsConvLoss, LossTargets
 from insconv.losses.uncertainty import (
     UncertaintyLoss,
@@ -24,6 +24,7 @@ __all__ = [
     "SemanticLoss",
     "UncertaintyLoss",
     "UncertaintyTargets",
+    "balanced_class_weights",
     "consistency_loss",
     "discriminative_loss",
     "semantic_loss",

@@ -50,6 +50,27 @@ def semantic_loss(
     return nll / denom
 
 
+def balanced_class_weights(counts: Sequence[int], power: float) -> list[float]:
+    """Class weights ``w_c = (median_f / f_c) ** power`` from voxel counts ``[C]``.
+
+    ``f_c`` is the class's share of the labelled voxels and ``median_f`` the median share
+    over the classes present; ``power`` 0 gives 1 everywhere, 1 full inverse-frequency
+    balance, 0.5 its square root. Classes without a voxel get 1 (they never enter the loss).
+    """
+    if power < 0:
+        raise ValueError(f"class_balance: must be >= 0, got {power}")
+    c = torch.as_tensor(list(counts), dtype=torch.float64)
+    if c.dim() != 1 or bool((c < 0).any()):
+        raise ValueError("counts: expected non-negative voxel counts [C]")
+    present = c > 0
+    if not bool(present.any()):
+        return [1.0] * c.numel()
+    f = c / c.sum()
+    w = torch.ones_like(f)
+    w[present] = (f[present].median() / f[present]) ** float(power)
+    return [float(v) for v in w]
+
+
 class SemanticLoss(nn.Module):
     """Module form of :func:`semantic_loss`; class weights (a plain sequence) as a buffer."""
 

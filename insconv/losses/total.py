@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from insconv.losses._common import IGNORE_INDEX, STUFF_CLASSES, check_corr, zero_like_graph
 from insconv.losses.consistency import consistency_loss
 from insconv.losses.discriminative import discriminative_loss
-from insconv.losses.semantic import semantic_loss
+from insconv.losses.semantic import balanced_class_weights, semantic_loss
 from insconv.losses.uncertainty import uncertainty_loss
 
 
@@ -70,6 +70,10 @@ class InsConvLoss(nn.Module):
         uncertainty_threshold: embedding distance above which a partial voxel is uncertain (0.8).
         uncertainty_pos_weight: optional BCE positive weight.
         class_weights: optional [C] cross-entropy class weights.
+        class_balance: when > 0 and no ``class_weights`` are given, the weights are
+            :func:`~insconv.losses.semantic.balanced_class_weights` of the training voxel
+            counts with this power, set by :meth:`set_class_counts` (the Lightning module does
+            this from the data module at setup).
         detach_complete: detach the complete-scene instance means in Eq. 9 (see
             :func:`insconv.losses.consistency.consistency_loss`).
     """
@@ -89,6 +93,7 @@ class InsConvLoss(nn.Module):
         uncertainty_threshold: float = 0.8,
         uncertainty_pos_weight: float | None = None,
         class_weights: Sequence[float] | None = None,
+        class_balance: float = 0.0,
         detach_complete: bool = False,
         stuff_classes: Sequence[int] = STUFF_CLASSES,
         ignore_index: int = IGNORE_INDEX,
@@ -112,8 +117,20 @@ class InsConvLoss(nn.Module):
         self.detach_complete = bool(detach_complete)
         self.stuff_classes = tuple(int(c) for c in stuff_classes)
         self.ignore_index = int(ignore_index)
+        if not float(class_balance) >= 0.0:
+            raise ValueError(f"class_balance: must be >= 0, got {class_balance}")
+        self.class_balance = float(class_balance) if class_weights is None else 0.0
         w = None if class_weights is None else torch.as_tensor(list(class_weights), dtype=torch.float32)
         self.register_buffer("class_weights", w, persistent=False)
+
+    def set_class_counts(self, counts: Sequence[int]) -> list[float] | None:
+        """Balance the cross-entropy by training voxel counts ``[C]`` (no-op unless
+        ``class_balance > 0``); returns the weights set, or None."""
+        if self.class_balance <= 0.0:
+            return None
+        w = balanced_class_weights(counts, self.class_balance)
+        self.class_weights = torch.tensor(w, dtype=torch.float32)  # a buffer: moves with the module
+        return w
 
     def forward(self, output: Any, targets: LossTargets | Mapping) -> tuple[Tensor, dict[str, Tensor]]:
         """Returns (total scalar with graph, dict of detached scalars).

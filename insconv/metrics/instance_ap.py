@@ -197,6 +197,14 @@ class InstanceAPEvaluator:
         inter = inter.reshape(len(order), num_gt)
         self._scenes.append(_Scene(gt_label, gt_count, labels, scores, count, pred_void, inter))
 
+    def add_clusters(self, gt_semantic: Any, gt_instance: Any, clusters: Any) -> None:
+        """Add one scene from a clustering result: any object with ``instance_ids`` [N]
+        (0 = none, else 1..K), ``labels`` [K] and ``scores`` [K] (e.g. ``Clusters``)."""
+        ids = _np(clusters.instance_ids, "instance_ids", np.int64).reshape(-1)
+        k = int(_np(clusters.labels, "labels", np.int64).size)
+        masks = ids[None, :] == np.arange(1, k + 1)[:, None]
+        self.add_scene(gt_semantic, gt_instance, masks, clusters.labels, clusters.scores)
+
     def _class_ap(self, cls: int, th: float) -> float:
         y_true: list[float] = []
         y_score: list[float] = []

@@ -57,11 +57,7 @@ class LevelEvaluator:
         sem_t = torch.from_numpy(member.semantic)
         self.semantic.update(logits.argmax(1), sem_t)
         clusters = self.clusterer(pred["coords"].cpu(), torch.softmax(logits, 1), pred["embedding"].float().cpu())
-        ids = clusters.instance_ids.numpy()
-        k = clusters.num_instances
-        masks = ids[None, :] == np.arange(1, k + 1)[:, None]
-        self.instances.add_scene(member.semantic, member.instance, masks,
-                                 clusters.labels.numpy(), clusters.scores.numpy())  # fmt: skip
+        self.instances.add_clusters(member.semantic, member.instance, clusters)
         self.scenes += 1
         self.voxels += len(member)
 

@@ -52,3 +52,34 @@ def test_gradcheck():
     target = torch.tensor([0, 4, -100, 2, 2, 1, -100])
     w = torch.tensor([1.0, 2.0, 0.5, 1.0, 3.0], dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda x: semantic_loss(x, target, w), (logits,))
+
+
+def test_balanced_class_weights():
+    from insconv.losses import balanced_class_weights
+
+    counts = [100, 400, 0, 25]  # shares 0.2, 0.8, -, 0.05; median share 0.2
+    w = balanced_class_weights(counts, 1.0)
+    assert w == pytest.approx([1.0, 0.25, 1.0, 4.0])
+    assert balanced_class_weights(counts, 0.5) == pytest.approx([1.0, 0.5, 1.0, 2.0])
+    assert balanced_class_weights(counts, 0.0) == [1.0] * 4
+    assert balanced_class_weights([0, 0], 0.5) == [1.0, 1.0]
+    with pytest.raises(ValueError, match="class_balance"):
+        balanced_class_weights(counts, -1.0)
+    with pytest.raises(ValueError, match="counts"):
+        balanced_class_weights([1, -1], 0.5)
+
+
+def test_class_balance_sets_the_cross_entropy_weights():
+    from insconv.losses import InsConvLoss
+
+    loss = InsConvLoss(class_balance=1.0)
+    assert loss.class_weights is None
+    assert loss.set_class_counts([100, 400, 0, 25]) == pytest.approx([1.0, 0.25, 1.0, 4.0])
+    assert torch.allclose(loss.class_weights, torch.tensor([1.0, 0.25, 1.0, 4.0]))
+    logits = torch.randn(6, 4)
+    target = torch.tensor([0, 1, 1, 3, 3, 0])
+    expect = semantic_loss(logits, target, torch.tensor([1.0, 0.25, 1.0, 4.0]))
+    assert torch.allclose(semantic_loss(logits, target, loss.class_weights), expect)
+    # explicit weights win; no balance: nothing set
+    assert InsConvLoss(class_weights=[1.0] * 4, class_balance=1.0).set_class_counts([1, 2, 3, 4]) is None
+    assert InsConvLoss().set_class_counts([1, 2, 3, 4]) is None

@@ -53,7 +53,7 @@ def test_model_loss_data_instantiate_with_primitive_hparams(tmp_path):
 def test_callbacks_and_loggers_instantiate(tmp_path):
     cfg = compose_train(_base(tmp_path) + ["callbacks=early_stopping", "logger=many"])
     names = {type(c).__name__ for c in instantiate_group(cfg.callbacks, "callbacks")}
-    assert names == {"ModelCheckpoint", "LearningRateMonitor", "TQDMProgressBar", "EarlyStopping"}
+    assert names == {"ModelCheckpoint", "LearningRateMonitor", "TQDMProgressBar", "EarlyStopping", "LearningCurves"}
     loggers = {type(lg).__name__ for lg in instantiate_group(cfg.logger, "logger")}
     assert loggers == {"CSVLogger", "TensorBoardLogger", "WandbLogger"}
     with pytest.raises(ValueError, match="_target_"):

@@ -34,14 +34,17 @@ def test_fast_dev_run(tiny_cache_dir, tmp_path):
 
 
 def test_train_then_eval(tiny_cache_dir, tmp_path):
-    value, out = _run(tmp_path, tiny_cache_dir, "trainer.max_epochs=3")
+    value, out = _run(tmp_path, tiny_cache_dir, "trainer.max_epochs=3", "clustering.min_size=3", "min_region_size=3")
     summary = json.loads((out / "train.json").read_text())
     assert summary["value"] == value and summary["epochs"] == 3
     best, last = Path(summary["best_checkpoint"]), Path(summary["last_checkpoint"])
     assert best.is_file() and last.is_file() and last.name == "last.ckpt"
     for term in ("semantic", "discriminative", "uncertainty", "consistency", "disc_pull", "disc_push"):
         assert f"val/{term}" in summary["metrics"] and f"train/{term}_epoch" in summary["metrics"]
-    assert "val/unc_auroc" in summary["metrics"]
+    assert "val/unc_auroc" in summary["metrics"] and "train/miou" in summary["metrics"]
+    history = (out / "metrics_history.csv").read_text().splitlines()
+    assert history[0].startswith("epoch,step,train/miou") and len(history) == 1 + 3  # one row per validation
+    assert (out / "learning_curves.png").stat().st_size > 1000
     csv = (out / "csv" / "version_0" / "metrics.csv").read_text().splitlines()[0]
     assert "train/consistency_step" in csv and "val_iou/wall" in csv and "lr-AdamW" in csv
 
@@ -60,8 +63,8 @@ def test_train_then_eval(tiny_cache_dir, tmp_path):
     assert math.isclose(full["miou"], summary["metrics"]["val/miou"], abs_tol=1e-5)
     assert math.isclose(full["macc"], summary["metrics"]["val/macc"], abs_tol=1e-5)
     assert metrics["levels"]["0.500"]["voxels"] < full["voxels"]
-    for k in ("ap", "ap50", "ap25"):
-        assert k in full and (full[k] is None or 0.0 <= full[k] <= 1.0 or math.isnan(full[k]))
+    for k in ("ap", "ap50", "ap25"):  # the best checkpoint's validation AP is eval.py's AP
+        assert 0.0 <= full[k] <= 1.0 and math.isclose(full[k], summary["metrics"][f"val/{k}"], abs_tol=1e-6)
     assert set(full["iou"]) >= {"wall", "floor", "cabinet"}
     md = (ev_out / "metrics.md").read_text()
     assert "| 1.000 |" in md and "| 0.500 |" in md and "AP@50" in md
