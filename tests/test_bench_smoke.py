@@ -40,3 +40,13 @@ def test_hand_feature_baseline_runs(tiny_cache_dir, tmp_path):
     runs = json.loads(out.read_text())["runs"]
     assert [r["seed"] for r in runs] == [0, 1]
     assert all(0.3 < r["train"]["miou"] <= 1.0 and 0.0 <= r["val"]["miou"] <= 1.0 for r in runs)
+
+
+def test_train_probe_runs(tiny_cache_dir, tmp_path):
+    res = subprocess.run([sys.executable, str(BENCH / "train_probe.py"), "--cache", str(tiny_cache_dir),
+                          "--split-dir", str(tiny_cache_dir), "--voxel-size", "0.1", "--steps", "4",
+                          "--eval-every", "2", "--recal", "2", "--batch-size", "2", "--class-balance", "0.5"],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    for row in ("| 2 |", "| 4 |", "| running |", "| recal |", "| batch |", "steps/s"):
+        assert row in res.stdout, res.stdout[-3000:]

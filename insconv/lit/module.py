@@ -26,7 +26,7 @@ from insconv.data.collate import GroupBatch
 from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
 from insconv.losses import InsConvLoss, LossTargets, uncertainty_targets
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
-from insconv.models import InsConvNet, SegmentationOutput
+from insconv.models import InsConvNet, SegmentationOutput, recalibrate_batchnorm
 from insconv.online.clustering import InstanceClusterer
 
 LOGGED_TERMS = ("total", "semantic", "discriminative", "disc_pull", "disc_push", "disc_reg",
@@ -164,27 +164,9 @@ class InsConvLitModule(LightningModule):
         self.log("train/oacc", _finite(s["oacc"]), sync_dist=True)
         self.train_complete.reset()
 
-    @torch.no_grad()
-    def recalibrate_batchnorm(self, batches: Sequence[GroupBatch]) -> None:
-        """Running statistics of every BatchNorm = equal-weight average over ``batches``."""
-        if not batches:
-            return
-        norms = [m for m in self.net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-        momenta = [m.momentum for m in norms]
-        training = self.net.training
-        for m in norms:
-            m.reset_running_stats()
-            m.momentum = None  # cumulative average
-        self.net.train()
-        for b in batches:
-            self.net(b.sparse())
-        for m, mom in zip(norms, momenta):
-            m.momentum = mom
-        self.net.train(training)
-
     def on_validation_epoch_start(self) -> None:
         if self.trainer.state.fn == "fit" and not self.trainer.sanity_checking:
-            self.recalibrate_batchnorm(list(self._recent))
+            recalibrate_batchnorm(self.net, [b.sparse() for b in self._recent])
 
     # ------------------------------------------------------------------ validation
     def validation_step(self, batch: GroupBatch, batch_idx: int) -> None:

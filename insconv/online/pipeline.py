@@ -48,7 +48,13 @@ from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.instance_fusion import InstanceFusion
-from insconv.online.selection import changed_only, frustum_mask, select_inputs, voxel_centres
+from insconv.online.selection import (
+    DEFAULT_THETA,
+    changed_only,
+    frustum_mask,
+    select_inputs,
+    voxel_centres,
+)
 from insconv.online.semantic_fusion import SemanticFusion
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
 from insconv.online.voxels import GrowArray, VoxelScene, feature_channels
@@ -87,7 +93,7 @@ class PipelineConfig:
 
     method: str = "ins_np"
     uncertainty: bool = True
-    theta: float = 0.4
+    theta: float = DEFAULT_THETA
     surround_pixel_margin: float = 0.25
     surround_depth_margin: float = 0.5
     context_radius: int = 2

@@ -27,6 +27,9 @@ from torch import Tensor
 from insconv.data.scene import check_intrinsic, check_pose
 from insconv.online._keys import as_tensor
 
+DEFAULT_THETA = 0.4
+"""The paper's uncertainty threshold of the input selection."""
+
 
 def _camera(intrinsic, pose) -> tuple[Tensor, Tensor]:
     """Checked float64 ``(K [3, 3], camera-to-world [4, 4])`` (see :func:`check_intrinsic` /
@@ -148,7 +151,7 @@ def _bool_mask(x, n: int, name: str) -> Tensor:
     return m.cpu()
 
 
-def select_inputs(changed, uncertainty, surround=None, theta: float = 0.4) -> Selection:
+def select_inputs(changed, uncertainty, surround=None, theta: float = DEFAULT_THETA) -> Selection:
     """Uncertainty-guided selection among the ``N`` voxels of the current scene.
 
     Args:

@@ -4,8 +4,11 @@ Full-scene inference of a training checkpoint (read without Lightning, ``weights
 the scenes of a split: for the complete reconstruction (level 1.0) and optionally partial
 reconstructions at ``cfg.levels``, per-voxel semantic mIoU / mAcc / per-class IoU, and
 instance AP / AP@50 / AP@25 (ScanNet protocol) of the embedding + connectivity clustering the
-online pipeline uses (:class:`insconv.online.clustering.InstanceClusterer`). Writes
-``metrics.json`` and ``metrics.md`` into the run directory and returns the metrics dict.
+online pipeline uses (:class:`insconv.online.clustering.InstanceClusterer`); on the partial
+scenes also the uncertainty head's calibration against the labels its loss uses (AUROC,
+positive rate, reliability bins, selection at the online theta). Writes ``metrics.json``,
+``metrics.md`` and, with partial levels, ``reliability.png`` into the run directory and
+returns the metrics dict.
 """
 
 from __future__ import annotations
@@ -23,8 +26,11 @@ from insconv.data.groups import CachedSource, GroupBuilder, Member
 from insconv.data.labels import SCANNET20_CLASSES, THING_CLASSES
 from insconv.json_io import write_json
 from insconv.lit.checkpoint import load_network
+from insconv.losses import InsConvLoss, uncertainty_targets
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
+from insconv.metrics.calibration import UncertaintyCalibration, plot_reliability
 from insconv.models import InsConvNet
+from insconv.online.selection import DEFAULT_THETA
 from insconv.sparse import SparseTensor
 from insconv.tasks._hydra import output_dir, torch_device
 
@@ -49,6 +55,7 @@ class LevelEvaluator:
         self.semantic = SemanticMetrics(num_classes)
         self.instances = InstanceAPEvaluator(THING_CLASSES, min_region_size=min_region_size)
         self.clusterer = clusterer
+        self.calibration = UncertaintyCalibration(thetas=(DEFAULT_THETA,))
         self.scenes = 0
         self.voxels = 0
 
@@ -60,6 +67,17 @@ class LevelEvaluator:
         self.instances.add_clusters(member.semantic, member.instance, clusters)
         self.scenes += 1
         self.voxels += len(member)
+
+    def add_uncertainty(self, member: Member, pred: dict[str, torch.Tensor], complete: dict[str, torch.Tensor],
+                        threshold: float) -> None:  # fmt: skip
+        """Score a partial member's uncertainty against the labels of its complete scene."""
+        rows = torch.from_numpy(np.flatnonzero(member.corr >= 0)).to(pred["logits"].device)
+        if rows.numel() == 0:
+            return
+        corr = torch.from_numpy(member.corr).to(rows.device)[rows]
+        t = uncertainty_targets(pred["logits"][rows], pred["embedding"][rows], complete["logits"],
+                                complete["embedding"], corr, threshold)  # fmt: skip
+        self.calibration.add(pred["uncertainty"][rows].float().cpu(), t.target.cpu())
 
     def compute(self, class_names: list[str]) -> dict[str, Any]:
         s = self.semantic.compute()
@@ -73,6 +91,7 @@ class LevelEvaluator:
             "ap": float(ap["ap"]), "ap50": float(ap["ap50"]), "ap25": float(ap["ap25"]),
             "ap_per_class": {v["name"]: {"ap": v["ap"], "ap50": v["ap50"], "ap25": v["ap25"]}
                              for v in ap["per_class"].values()},
+            "uncertainty": self.calibration.compute() if len(self.calibration) else None,
         }  # fmt: skip
 
 
@@ -101,6 +120,17 @@ def markdown_report(metrics: dict[str, Any]) -> str:
             ap = m["ap_per_class"].get(name, {}).get("ap50")
             cells += [_pct(m["iou"][name]), _pct(m["acc"][name]), _pct(ap)]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    unc = {t: m["uncertainty"] for t, m in levels.items() if m.get("uncertainty")}
+    if unc:
+        lines += ["", "Uncertainty head on the partial scenes (positive: the voxel's output still changes; "
+                  "see reliability.png):", "",
+                  "| level | voxels | AUROC | positive rate | mean prob | ECE | theta | selected | recall | precision |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for t, u in unc.items():
+            for th, v in u["theta"].items():
+                lines.append(f"| {t} | {u['voxels']} | {u['auroc']:.3f} | {_pct(u['pos_rate'])} | {u['mean_prob']:.3f} | "
+                             f"{u['ece']:.3f} | {th} | {_pct(v['selected'])} | {_pct(v['recall'])} | "
+                             f"{_pct(v['precision'])} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -129,14 +159,19 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     num_classes = int(hp["num_classes"])
     class_names = list(hp.get("class_names") or SCANNET20_CLASSES[:num_classes])
     levels = sorted({float(v) for v in (cfg.get("levels") or [])} - {1.0})
+    threshold = float((hp.get("loss") or {}).get("uncertainty_threshold", InsConvLoss().uncertainty_threshold))
     evals: dict[float, LevelEvaluator] = {}
     for i, name in enumerate(names):
         src = CachedSource(dm.cache_dir, name)
         group = builder.build(src, np.random.default_rng([int(dm.seed), i]), levels=levels,
                               augment=False, crop=False)  # fmt: skip
+        complete = predict_member(net, group.complete, device)
         for member in group.members:  # partial members carry the cached level they came from
             ev = evals.setdefault(member.level, LevelEvaluator(num_classes, clusterer, int(cfg.min_region_size)))
-            ev.add(member, predict_member(net, member, device))
+            pred = complete if member is group.complete else predict_member(net, member, device)
+            ev.add(member, pred)
+            if member is not group.complete:
+                ev.add_uncertainty(member, pred, complete, threshold)
         log.info("[%d/%d] %s: %d voxels", i + 1, len(names), name, len(group.complete))
     per_level = {f"{lv:.3f}": ev.compute(class_names) for lv, ev in sorted(evals.items(), key=lambda kv: -kv[0])}
     metrics = {
@@ -146,6 +181,9 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     out = output_dir(cfg)
     write_json(out / "metrics.json", metrics)
     (out / "metrics.md").write_text(markdown_report(metrics))
+    unc = {f"level {t}": m["uncertainty"] for t, m in per_level.items() if m["uncertainty"]}
+    if unc:
+        plot_reliability(unc, out / "reliability.png")
     full = per_level["1.000"]
     log.info("mIoU %.1f  mAcc %.1f  AP@50 %.1f  AP@25 %.1f  -> %s", 100 * full["miou"], 100 * full["macc"],
              100 * full["ap50"], 100 * full["ap25"], out / "metrics.json")  # fmt: skip

@@ -19,6 +19,7 @@ from insconv.lit.module import InsConvLitModule
 from insconv.lit.schedules import WarmupCosine, cosine_with_warmup, one_cycle
 from insconv.losses import uncertainty_targets
 from insconv.metrics import SemanticMetrics
+from insconv.models import recalibrate_batchnorm
 
 NET = dict(in_channels=3, m=4, levels=2, reps=1, embed_dim=4)
 
@@ -190,19 +191,19 @@ def test_load_network_errors(tmp_path):
         load_network(tmp_path / "bad.ckpt")
 
 
-def test_batchnorm_recalibration_is_the_average_over_the_batches(tiny_cache_dir):
+def test_batchnorm_recalibration_is_the_average_over_the_inputs(tiny_cache_dir):
     mod = InsConvLitModule(**NET)
     batches = [_batch(tiny_cache_dir, [n]) for n in TRAIN_SCENES[:2]]
     bn = mod.net.backbone.body.pre_blocks[0].bn1  # sees the stem's output
     stem_out = [mod.net.backbone.stem(b.sparse()).feats.detach() for b in batches]
     mod.eval()
-    mod.recalibrate_batchnorm(batches)
+    assert recalibrate_batchnorm(mod.net, [b.sparse() for b in batches]) == 2
     assert not mod.net.training and bn.momentum == 0.1  # mode and momentum restored
     mean = torch.stack([f.mean(0) for f in stem_out]).mean(0)
     var = torch.stack([f.var(0, unbiased=True) for f in stem_out]).mean(0)
     assert torch.allclose(bn.running_mean, mean, atol=1e-6) and torch.allclose(bn.running_var, var, atol=1e-5)
     assert int(bn.num_batches_tracked) == 2
     before = [p.clone() for p in mod.parameters()]
-    mod.recalibrate_batchnorm(batches)  # statistics only: no parameter moves, the same result again
+    recalibrate_batchnorm(mod.net, [b.sparse() for b in batches])  # statistics only: no parameter moves, the same result again
     assert all(torch.equal(a, b) for a, b in zip(before, mod.parameters()))
     assert torch.allclose(bn.running_mean, mean, atol=1e-6)

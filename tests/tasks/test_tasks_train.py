@@ -68,6 +68,10 @@ def test_train_then_eval(tiny_cache_dir, tmp_path):
     assert set(full["iou"]) >= {"wall", "floor", "cabinet"}
     md = (ev_out / "metrics.md").read_text()
     assert "| 1.000 |" in md and "| 0.500 |" in md and "AP@50" in md
+    unc = metrics["levels"]["0.500"]["uncertainty"]
+    assert metrics["levels"]["1.000"]["uncertainty"] is None and unc["voxels"] > 0
+    assert 0.0 <= unc["auroc"] <= 1.0 and 0.0 < unc["pos_rate"] < 1.0 and "0.4" in unc["theta"]
+    assert "Uncertainty head" in md and (ev_out / "reliability.png").stat().st_size > 1000
 
 
 def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_path):
