@@ -27,12 +27,13 @@ augment:
   brightness: 0.05
   contrast: 0.1
   color_gain: 0.03
-max_voxels: 10000         # crop training groups to about this many complete voxels (null: whole
-                          # rooms); on CPU more, smaller steps learn faster per second
+max_voxels: 5000          # crop training groups to about this many complete voxels (null: whole
+                          # rooms); with batch_size 2 a step holds the voxels of one 10k crop
 partial_source: auto      # auto | cache | sweep
 val_levels: null          # default: K evenly spaced levels
 val_max_voxels: null
-batch_size: 1             # groups per batch
+batch_size: 2             # groups per batch: >= 2 rooms in every BatchNorm (one room per step
+                          # teaches per-room normalisation that no running statistic reproduces)
 val_batch_size: 1
 num_workers: 1
 pin_memory: false

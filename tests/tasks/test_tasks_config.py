@@ -26,6 +26,9 @@ def test_defaults_are_the_main_job(tmp_path):
     cfg = compose_train(_base(tmp_path))
     assert cfg.data.dataset == "synthetic" and cfg.data.voxel_size == 0.05
     assert cfg.model.m == 16 and cfg.trainer.accelerator == "cpu" and cfg.trainer.devices == 1
+    # the main job's recipe (docs/TRAINING.md): 2 rooms per BatchNorm, balanced CE, light Eq. 6
+    assert (cfg.data.batch_size, cfg.data.max_voxels, cfg.model.bn_recalibration) == (2, 5000, 32)
+    assert (cfg.loss.class_balance, cfg.loss.discriminative_weight) == (0.5, 0.25)
     assert cfg.logger.wandb.offline is True  # works without an account
     assert cfg.callbacks.last_checkpoint.filename == "last" and cfg.callbacks.last_checkpoint.every_n_epochs == 1
     assert cfg.callbacks.model_checkpoint.monitor == cfg.optimized_metric == "val/miou"

@@ -77,7 +77,7 @@ def test_train_then_eval(tiny_cache_dir, tmp_path):
 def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_path):
     _, ref = _run(tmp_path, tiny_cache_dir, "trainer.max_epochs=3", "validate_best=false", name="ref")
     crash = ["trainer.max_epochs=3", "validate_best=false",
-             "+callbacks.crash._target_=trainkit.CrashAt", "+callbacks.crash.epoch=2", "+callbacks.crash.batch=2"]  # fmt: skip
+             "+callbacks.crash._target_=trainkit.CrashAt", "+callbacks.crash.epoch=2", "+callbacks.crash.batch=1"]  # fmt: skip
     with pytest.raises(Crash):
         _run(tmp_path, tiny_cache_dir, *crash, name="resumed")
     out = tmp_path / "resumed" / "run"
@@ -85,7 +85,7 @@ def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_pat
     _run(tmp_path, tiny_cache_dir, "trainer.max_epochs=3", "validate_best=false", "ckpt_path=last", name="resumed")
     a = torch.load(ref / "checkpoints" / "last.ckpt", weights_only=True)
     b = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)
-    assert a["epoch"] == b["epoch"] == 2 and a["global_step"] == b["global_step"] == 12
+    assert a["epoch"] == b["epoch"] == 2 and a["global_step"] == b["global_step"] == 6  # 2 batches of 2 groups
     assert a["state_dict"].keys() == b["state_dict"].keys()
     for k, v in a["state_dict"].items():
         assert torch.equal(v, b["state_dict"][k]), k
@@ -95,7 +95,7 @@ def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_pat
 
 def test_ddp_sim_two_cpu_processes(tiny_cache_dir, tmp_path):
     value, out = _run(tmp_path, tiny_cache_dir, "trainer=ddp_sim", "trainer.max_epochs=1", "validate_best=false",
-                      "trainer.check_val_every_n_epoch=1")  # fmt: skip
+                      "trainer.check_val_every_n_epoch=1", "data.batch_size=1")  # fmt: skip
     assert math.isfinite(value)
     summary = json.loads((out / "train.json").read_text())
     assert summary["global_step"] == 2  # 4 train scenes over 2 ranks, batch 1
@@ -171,7 +171,7 @@ def test_synthetic_path_builds_the_set_and_trains(tmp_path):
     root = tmp_path / "synthetic"
     assert (root / "dataset.json").is_file() and len(list((root / "cache").iterdir())) == 3
     summary = json.loads((tmp_path / "syn" / "run" / "train.json").read_text())
-    assert summary["global_step"] == 2 and "val/miou_partial" in summary["metrics"]
+    assert summary["global_step"] == 1 and "val/miou_partial" in summary["metrics"]  # 2 rooms, 1 batch of 2
 
 
 def test_last_checkpoint_follows_every_epoch_not_only_the_best(tiny_cache_dir, tmp_path):
@@ -179,5 +179,5 @@ def test_last_checkpoint_follows_every_epoch_not_only_the_best(tiny_cache_dir, t
     _, out = _run(tmp_path, tiny_cache_dir, "trainer.max_epochs=3", "validate_best=false",
                   "callbacks.model_checkpoint.monitor=epoch", "callbacks.model_checkpoint.mode=min")  # fmt: skip
     last = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)
-    assert last["epoch"] == 2 and last["global_step"] == 12
+    assert last["epoch"] == 2 and last["global_step"] == 6  # 2 batches of 2 groups per epoch
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch_000.ckpt", "last.ckpt"]
