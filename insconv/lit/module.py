@@ -29,10 +29,10 @@ from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
 from insconv.models import InsConvNet, SegmentationOutput, recalibrate_batchnorm
 from insconv.online.clustering import InstanceClusterer
 
-LOGGED_TERMS = ("total", "semantic", "discriminative", "disc_pull", "disc_push", "disc_reg",
-                "uncertainty", "consistency", "uncertainty_pos_rate")  # fmt: skip
 log = logging.getLogger(__name__)
 
+LOGGED_TERMS = ("total", "semantic", "discriminative", "disc_pull", "disc_push", "disc_reg",
+                "uncertainty", "consistency", "uncertainty_pos_rate")  # fmt: skip
 PROGRESS_BAR_METRICS = ("val/miou", "val/ap50", "val/semantic")
 DEFAULT_OPTIMIZER = {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 1e-4}
 
@@ -125,8 +125,10 @@ class InsConvLitModule(LightningModule):
     def setup(self, stage: str) -> None:
         """Class-balanced cross-entropy (``loss.class_balance > 0``): weights from the training
         split's voxel counts, which the data module provides."""
+        if stage != "fit" or self.criterion.class_balance <= 0 or self.criterion.class_weights is not None:
+            return  # validation / test use the loss only for logging; weights are set once
         dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        if self.criterion.class_balance > 0 and dm is not None and hasattr(dm, "class_counts"):
+        if dm is not None and hasattr(dm, "class_counts"):
             w = self.criterion.set_class_counts(dm.class_counts(self.hparams.num_classes))
             log.info("class-balanced cross-entropy (power %.2f): weights %s", self.criterion.class_balance,
                      " ".join(f"{v:.2f}" for v in w))  # fmt: skip
