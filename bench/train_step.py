@@ -13,6 +13,13 @@ spconv (1 thread) is timed beside it: forward always, the full step where its ba
 
     .venv/bin/python bench/train_step.py             # all cases (tens of minutes on 2 cores)
     .venv/bin/python bench/train_step.py --quick     # 5 cm only, 1 timed round
+    .venv/bin/python bench/train_step.py --quick --main-job  # + the main job's own batches (data/synthetic)
+
+``--main-job`` adds the batches of ``make train`` itself: the composed training config
+(conf/train.yaml: its data module, model size and losses) on the built synthetic set, loaded in
+the benchmark process (loader seconds per group, i.e. what the one loader worker must keep
+under the step), and the step's sparse-conv arithmetic (pairs x C_in x C_out, forward, dx and
+dW) at this core's measured fp32 GEMM rate: the step's floor were every conv a peak-rate GEMM.
 """
 
 from __future__ import annotations
@@ -236,6 +243,109 @@ def run_case(model: str, voxel: float, engine: str, threads: int, rounds: int, w
     return res
 
 
+def gemm_peak_gflops(threads: int, device: str) -> float:
+    """Best fp32 GEMM rate of this device at ``threads`` (square 1024 products, best of 5)."""
+    torch.set_num_threads(threads)
+    dev = torch.device(device)
+    a, b = torch.randn(1024, 1024, device=dev), torch.randn(1024, 1024, device=dev)
+    best = math.inf
+    for _ in range(6):
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        a @ b
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * 1024**3 / best / 1e9
+
+
+def conv_multiply_adds(net: torch.nn.Module, x) -> int:
+    """Multiply-adds of one forward of ``net`` on ``x`` in its sparse convs (pairs x C_in x C_out)."""
+    from insconv.sparse import SparseDownConv3d, SparseUpConv3d, SubMConv3d
+
+    total = [0]
+
+    def hook(module, inputs, _output):
+        t = inputs[-1] if isinstance(module, SparseUpConv3d) else inputs[0]
+        kmap = t.submanifold_map(module.kernel_size, module.dilation) if isinstance(module, SubMConv3d) else t.down()[1]
+        total[0] += kmap.num_pairs * module.in_channels * module.out_channels
+
+    handles = [m.register_forward_hook(hook) for m in net.modules()
+               if isinstance(m, (SubMConv3d, SparseDownConv3d, SparseUpConv3d))]  # fmt: skip
+    with torch.no_grad():
+        net(x)
+    for h in handles:
+        h.remove()
+    return total[0]
+
+
+def run_main_job(overrides: list[str], threads: int, rounds: int, warmup: int, device: str) -> dict:
+    """The main job's own batches (conf/train.yaml composed with ``overrides``), loaded here."""
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    repo = Path(__file__).resolve().parents[1]
+    with initialize_config_dir(config_dir=str(repo / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"paths.root_dir={repo}", *overrides, "data.num_workers=0",
+                                          "data.persistent_workers=false"])  # fmt: skip
+    torch.set_num_threads(threads)
+    torch.manual_seed(cfg.seed)
+    dev = torch.device(device)
+    dm = instantiate(cfg.data)
+    dm.setup("fit")
+    def epochs():  # as many epochs of the training loader as the rounds need
+        while True:
+            yield from dm.train_dataloader()
+
+    loader = epochs()
+    n_batches = warmup + rounds
+    t0 = time.perf_counter()
+    batches = [next(loader) for _ in range(n_batches)]
+    load_s = (time.perf_counter() - t0) / (n_batches * cfg.data.batch_size)
+    crit = instantiate(cfg.loss)
+    crit.set_class_counts(dm.class_counts())
+    net = InsConvNet(dm.in_channels, m=cfg.model.m, levels=cfg.model.levels, reps=cfg.model.reps,
+                     num_classes=cfg.model.num_classes, embed_dim=cfg.model.embed_dim).to(dev)  # fmt: skip
+    opt = torch.optim.AdamW(net.parameters(), lr=float(cfg.model.optimizer.lr))
+    batches = [b.to(dev) for b in batches]
+    macs = [conv_multiply_adds(net, b.sparse()) for b in batches[warmup:]]
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+
+    base = _rss_mib()
+    steps, fwds = [], []
+    for r, b in enumerate(batches):
+        x = b.sparse()  # fresh kernel maps, as every training batch has
+        sync()
+        t = time.perf_counter()
+        loss, _ = crit(net(x), LossTargets(b.batch, b.semantic, b.instance, b.corr))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sync()
+        if r >= warmup:
+            steps.append(time.perf_counter() - t)
+            x = b.sparse()
+            t = time.perf_counter()
+            with torch.no_grad():
+                net(x)
+            sync()
+            fwds.append(time.perf_counter() - t)
+    voxels = [int(b.coords.shape[0]) for b in batches[warmup:]]
+    peak = gemm_peak_gflops(threads, device)
+    return {"model": "small (main job)", "voxel": cfg.data.voxel_size, "engine": "insconv", "threads": threads,
+            "device": device, "params": sum(p.numel() for p in net.parameters()),
+            "voxels": int(statistics.median(voxels)), "complete_voxels": int(statistics.median(
+                [int(b.row_complete.sum()) for b in batches[warmup:]])),
+            "step_s": statistics.median(steps), "forward_s": statistics.median(fwds),
+            "voxels_per_s": sum(voxels) / sum(steps), "loader_s_per_group": load_s,
+            "groups_per_step": int(cfg.data.batch_size), "conv_gflop_step": 3 * 2 * statistics.median(macs) / 1e9,
+            "gemm_peak_gflops": peak, "peak_rss_mib": _peak_rss_mib(), "step_rss_mib": _peak_rss_mib() - base}  # fmt: skip
+
+
 def _spconv_available() -> bool:
     try:
         import spconv.pytorch  # noqa: F401
@@ -255,8 +365,14 @@ def main() -> None:
     ap.add_argument("--no-spconv", action="store_true")
     ap.add_argument("--quick", action="store_true", help="5 cm only, 1 timed round")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--main-job", action="store_true", help="also time the main job's batches (built data/synthetic)")
+    ap.add_argument("--override", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                    help="Hydra overrides of the main job's config (e.g. data.max_voxels=10000)")
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # model:voxel:engine (child process)
     args = ap.parse_args()
+    if args.case == "main":
+        print(json.dumps(run_main_job(args.override, args.threads, args.rounds, args.warmup, args.device)))
+        return
     if args.case:
         model, voxel, engine = args.case.split(":")
         threads = 1 if engine == "spconv" else args.threads
@@ -265,20 +381,23 @@ def main() -> None:
     if args.quick:
         args.voxels, args.rounds = [0.05], 1
     engines = ["insconv"] + (["spconv"] if not args.no_spconv and _spconv_available() else [])
+    cases = [(f"{model}:{voxel}:{engine}", dict(model=model, voxel=voxel, engine=engine))
+             for voxel in args.voxels for model in args.models for engine in engines]  # fmt: skip
+    if args.main_job:
+        cases.append(("main", dict(model="small (main job)", voxel=0.05, engine="insconv")))
     results = []
-    for voxel in args.voxels:
-        for model in args.models:
-            for engine in engines:
-                cmd = [sys.executable, __file__, "--case", f"{model}:{voxel}:{engine}", "--threads", str(args.threads),
-                       "--rounds", str(args.rounds), "--warmup", str(args.warmup), "--device", args.device]  # fmt: skip
-                t0 = time.perf_counter()
-                p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
-                if p.returncode != 0:
-                    results.append({"model": model, "voxel": voxel, "engine": engine,
-                                    "step_error": p.stderr.strip().splitlines()[-1][:100] if p.stderr else "failed"})  # fmt: skip
-                else:
-                    results.append(json.loads(p.stdout.strip().splitlines()[-1]))
-                print(f"  {model} {voxel * 100:.0f} cm {engine}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    for case, spec in cases:
+        cmd = [sys.executable, __file__, "--case", case, "--threads", str(args.threads), "--rounds", str(args.rounds),
+               "--warmup", str(args.warmup), "--device", args.device]  # fmt: skip
+        if args.override:
+            cmd += ["--override", *args.override]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+        if p.returncode != 0:
+            results.append({**spec, "step_error": p.stderr.strip().splitlines()[-1][:100] if p.stderr else "failed"})
+        else:
+            results.append(json.loads(p.stdout.strip().splitlines()[-1]))
+        print(f"  {case}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     print(f"## Training step ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch "
           f"{torch.__version__}, device {args.device}; insconv at {args.threads} thread(s), spconv at 1)\n")  # fmt: skip
     print("Group = complete reference room + partial scenes at 1/3 and 2/3 (sweep prefixes); step = forward,"
@@ -299,6 +418,14 @@ def main() -> None:
         vox = f"{r['voxels']:,} ({r['complete_voxels']:,})" if "voxels" in r else "-"
         print(f"| {r['model']} | {r['voxel'] * 100:.0f} cm | {r['engine']} | {r.get('params', 0):,} | {vox} | "
               f"{step} | {vps} | {fwd} | {mem} |")  # fmt: skip
+    main_rows = [r for r in results if "loader_s_per_group" in r]
+    for r in main_rows:
+        floor = r["conv_gflop_step"] / r["gemm_peak_gflops"]
+        print(f"\nMain job ({r['groups_per_step']} groups per step, median of {args.rounds} batches): loader "
+              f"{r['loader_s_per_group']:.3f} s per group ({r['loader_s_per_group'] * r['groups_per_step'] / r['step_s']:.2f}"
+              f" of a step); {r['voxels_per_s']:,.0f} voxels/s; sparse-conv arithmetic {r['conv_gflop_step']:.2f} GFLOP"
+              f" per step (forward, dx, dW) = {floor:.3f} s at the measured {r['gemm_peak_gflops']:.0f} GFLOP/s"
+              f" GEMM peak, {floor / r['step_s']:.0%} of the step.")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

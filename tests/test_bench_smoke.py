@@ -50,3 +50,18 @@ def test_train_probe_runs(tiny_cache_dir, tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     for row in ("| 2 |", "| 4 |", "| running |", "| recal |", "| batch |", "steps/s"):
         assert row in res.stdout, res.stdout[-3000:]
+
+
+def test_train_step_main_job_runs(tiny_cache_dir, tmp_path):
+    out = tmp_path / "steps.json"
+    over = ["data=scannet", f"data.root={tmp_path}/data", f"data.cache_dir={tiny_cache_dir}",
+            f"data.split_dir={tiny_cache_dir}", "data.raw_root=null", "data.voxel_size=0.1", "data.max_voxels=null"]
+    res = subprocess.run([sys.executable, str(BENCH / "train_step.py"), "--models", "small", "--voxels", "0.05",
+                          "--rounds", "2", "--warmup", "1", "--no-spconv", "--main-job", "--override", *over,
+                          "--json", str(out)], capture_output=True, text=True, timeout=600, cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "| small (main job) | 10 cm | insconv |" in res.stdout, res.stdout[-3000:]
+    main = [r for r in json.loads(out.read_text()) if r["model"] == "small (main job)"][0]
+    assert main["groups_per_step"] == 2 and main["loader_s_per_group"] > 0 and main["step_s"] > 0
+    assert main["conv_gflop_step"] > 0 and main["gemm_peak_gflops"] > 0
+    assert "loader" in res.stdout and "GEMM peak" in res.stdout

@@ -8,8 +8,9 @@ cover almost every row, so for a group with pattern ``(k_1..k_s)`` the conv is o
 GEMM: the gathered input rows ``[n, s * C_in]`` (an im2col holding only existing pairs)
 times the stacked weights ``weight[k_1..k_s]`` ``[s * C_in, C_out]``, written straight into
 the output. There is no scatter-add and every product is a real pair. Rows of rare patterns
-(groups below :data:`MIN_GROUP_ROWS`) take the classic per-offset gather-GEMM-scatter path.
-A final row permutation restores the map's output order.
+(groups below :data:`MIN_GROUP_ROWS`) take the per-offset path: one gather of all their pairs
+(offset-major), one GEMM per offset, one scatter-add. A final row permutation restores the
+map's output order.
 
 The backward pass uses the plan of the transposed map (for a full submanifold map that is
 the same plan with mirrored offsets, free): one im2col gather of ``grad_out`` per chunk feeds
@@ -20,8 +21,9 @@ shapes, never on the thread count. BLAS libraries are the one place where work i
 thread in ways that change rounding (MKL re-blocks long reductions by thread count; oneDNN's
 bf16 kernels differ on row tails), so every GEMM keeps to shapes measured to be thread-count
 invariant (:data:`CPU_MAX_REDUCTION`, :data:`CPU_HALF_MAX_REDUCTION`) and longer reductions
-run as a fixed sequence of calls. Per-offset scatters never see a repeated row (one row per
-offset), so no result depends on the order of atomic adds on CUDA.
+run as a fixed sequence of calls. On CUDA the scatter-add runs per offset, so it never sees a
+repeated row (one row per offset) and no result depends on the order of atomic adds; the CPU
+scatter-add adds repeated rows in index order, so there one call covers all offsets.
 """
 
 from __future__ import annotations
@@ -62,6 +64,9 @@ precision GEMMs are computed in fp32."""
 CPU_HALF_ROW_MULTIPLE = 64
 WORKSPACE_MAX_BYTES = 1 << 30
 """Largest plan-order output kept as a reusable per-thread CPU workspace (avoids page faults)."""
+PAIR_WORKSPACE_MAX_BYTES = 1 << 26
+"""The same for the gathered rows and products of the per-offset pairs (three such buffers;
+larger ones are allocated per call, so big scenes do not keep them resident)."""
 
 
 @dataclass
@@ -320,22 +325,24 @@ def _on_host_threads(tasks: list) -> None:
 _workspace = threading.local()
 
 
-def _plan_order_buffer(n: int, c: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``[n, c]`` scratch for results in plan order: a reused per-thread buffer on CPU.
+def _scratch(slot: str, n: int, c: int, dtype: torch.dtype, device: torch.device,
+             max_bytes: int = WORKSPACE_MAX_BYTES) -> Tensor:
+    """``[n, c]`` scratch (plan-order results, gathered pair rows, their products): a reused
+    per-thread buffer per ``slot`` and dtype on CPU.
 
     Fresh multi-megabyte CPU allocations are paid in page faults on every call; CUDA has a
     caching allocator already.
     """
     size = n * c
     nbytes = size * dtype.itemsize
-    if device.type != "cpu" or nbytes > WORKSPACE_MAX_BYTES:
+    if device.type != "cpu" or nbytes > max_bytes:
         return torch.empty(n, c, dtype=dtype, device=device)
     store = getattr(_workspace, "buffers", None)
     if store is None:
         store = _workspace.buffers = {}
-    buf = store.get(dtype)
+    buf = store.get((slot, dtype))
     if buf is None or buf.numel() < size:
-        buf = store[dtype] = torch.empty(size, dtype=dtype)
+        buf = store[(slot, dtype)] = torch.empty(size, dtype=dtype)
     return buf[:size].view(n, c)
 
 
@@ -375,6 +382,39 @@ def _run_groups(feats: Tensor, weight: Tensor, plan: _Plan, outp: Tensor, group_
                 _mm(buf.view(r, width), wg, outp[first : first + r])
 
 
+def _gather(src: Tensor, idx: Tensor, slot: str) -> Tensor:
+    """``src[idx]`` into the scratch buffer ``slot``."""
+    out = _scratch(slot, idx.shape[0], src.shape[1], src.dtype, src.device, PAIR_WORKSPACE_MAX_BYTES)
+    torch.index_select(src, 0, idx, out=out)
+    return out
+
+
+def _offset_products(rows: Tensor, weight: Tensor, slices: list[tuple[int, int, int]], dtype: torch.dtype) -> Tensor:
+    """``rows[s:e] @ weight[k]`` for every ``(k, s, e)`` of ``slices``: ``[P, C_out]`` in ``dtype``.
+
+    The rows of all offsets are gathered once (offset-major) and scattered by
+    :func:`_scatter_pairs`; only the GEMMs run per offset.
+    """
+    out = _scratch("pair_products", rows.shape[0], weight.shape[2], dtype, rows.device, PAIR_WORKSPACE_MAX_BYTES)
+    for k, s, e in slices:
+        _mm(rows[s:e], weight[k].contiguous(), out[s:e])
+    return out
+
+
+def _scatter_pairs(acc: Tensor, out_rows: Tensor, products: Tensor, slices: list[tuple[int, int, int]]) -> None:
+    """``acc[out_rows[p]] += products[p]`` for the offset-major pairs of ``slices``.
+
+    CPU: one ``index_add_``, which adds repeated rows in index order, i.e. each output row's
+    terms in offset order, as one scatter per offset would. CUDA: one scatter per offset (no
+    repeated row within one), so no result depends on the order of atomic adds.
+    """
+    if acc.device.type == "cpu":
+        acc.index_add_(0, out_rows, products)
+        return
+    for _, s, e in slices:
+        acc.index_add_(0, out_rows[s:e], products[s:e])
+
+
 def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
     """Plan execution: ``[n_in, C_in] -> [n_out, C_out]`` (no autograd, dtype of ``feats``).
 
@@ -388,7 +428,7 @@ def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
     if plan.rows is None:
         outp = None
     else:
-        outp = _plan_order_buffer(plan.n_out, cout, dt, dev)
+        outp = _scratch("plan_order", plan.n_out, cout, dt, dev)
     parts = _host_parts(plan, cin, cout, feats)
     if parts is None:
         _run_groups(feats, weight, plan, outp, range(len(plan.groups)))
@@ -401,10 +441,9 @@ def _run(feats: Tensor, weight: Tensor, plan: _Plan) -> Tensor:
             acc = out = torch.zeros(plan.n_out, cout, dtype=dt, device=dev)
         else:
             acc = torch.zeros(n_left, cout, dtype=acc_dt, device=dev)
-        for k, s, e in plan.left_slices:
-            part = torch.empty(e - s, cout, dtype=acc_dt, device=dev)
-            _mm(feats.index_select(0, plan.left_in[s:e]), weight[k].contiguous(), part)
-            acc.index_add_(0, plan.left_out[s:e], part)
+        rows_in = _gather(feats, plan.left_in, "pair_rows")
+        _scatter_pairs(acc, plan.left_out, _offset_products(rows_in, weight, plan.left_slices, acc_dt),
+                       plan.left_slices)
         if plan.rows is None:
             return acc.to(dt)
         outp[plan.dense_rows :] = acc
@@ -438,7 +477,7 @@ def _backward(
         return dx, gw
     outp = None
     if need_dx and plan_t.rows is not None:
-        outp = _plan_order_buffer(plan_t.n_out, cin, dt, dev)
+        outp = _scratch("plan_order", plan_t.n_out, cin, dt, dev)
     gbuf = xbuf = None
     for gi, g in enumerate(plan_t.groups):
         width = g.s * cout
@@ -489,21 +528,22 @@ def _backward(
             acc = torch.zeros(plan_t.n_out, cin, dtype=dt, device=dev)
         else:
             acc = torch.zeros(n_left, cin, dtype=acc_dt, device=dev)
-    for k, s, e in plan_t.left_slices:
-        g_rows = grad_out.index_select(0, plan_t.left_in[s:e])
+    if plan_t.left_slices:
+        g_left = _gather(grad_out, plan_t.left_in, "pair_rows")
         if need_dx:
-            part = torch.empty(e - s, cin, dtype=acc_dt, device=dev)
-            _mm(g_rows, wt[k].contiguous(), part)
-            acc.index_add_(0, plan_t.left_out[s:e], part)
+            _scatter_pairs(acc, plan_t.left_out, _offset_products(g_left, wt, plan_t.left_slices, acc_dt),
+                           plan_t.left_slices)
         if need_dw:
-            x_rows = feats.index_select(0, plan_t.left_out_rows[s:e]).to(acc_dt)
-            g32 = g_rows.to(acc_dt)
-            if cin >= 16 or cin >= cout:  # the long reduction wants the larger side as GEMM rows
-                _mm(x_rows.t(), g32, gw[k], accumulate=True)
-            else:
-                tmp = torch.zeros(cout, cin, dtype=acc_dt, device=dev)
-                _mm(g32.t(), x_rows, tmp, accumulate=True)
-                gw[k] += tmp.t()
+            x_left = _gather(feats, plan_t.left_out_rows, "pair_inputs").to(acc_dt)
+            g_left = g_left.to(acc_dt)
+            for k, s, e in plan_t.left_slices:
+                x_rows, g32 = x_left[s:e], g_left[s:e]
+                if cin >= 16 or cin >= cout:  # the long reduction wants the larger side as GEMM rows
+                    _mm(x_rows.t(), g32, gw[k], accumulate=True)
+                else:
+                    tmp = torch.zeros(cout, cin, dtype=acc_dt, device=dev)
+                    _mm(g32.t(), x_rows, tmp, accumulate=True)
+                    gw[k] += tmp.t()
     if need_dw:
         gw += gw_t.transpose(1, 2)
     if need_dx:
