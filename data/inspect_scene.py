@@ -26,10 +26,10 @@ def contact_sheet(scan_dir: Path, out: Path, n: int = 4, dpi: int = 80) -> Path:
     import matplotlib.pyplot as plt
 
     from insconv.data.labels import colorize, instance_colors
-    from insconv.data.scannet import ScanNetFrames
+    from insconv.data.scannet import scan_frames
 
-    seq = ScanNetFrames(scan_dir)
-    if len(seq) == 0:
+    seq = scan_frames(scan_dir)
+    if seq is None or len(seq) == 0:
         raise ValueError(f"{scan_dir}: no frames to show")
     ids = np.unique(np.linspace(0, len(seq) - 1, n).round().astype(int))
     cols = 4 if seq.has_labels else 2

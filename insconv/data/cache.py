@@ -22,6 +22,7 @@ import os
 import shutil
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -280,7 +281,7 @@ def preprocess_scannet_scan(
 ) -> str:
     """Cache one ScanNet-layout scan (real or synthetic): mesh points and, when the exported
     frames exist, reconstructions. Returns 'done' or 'skipped' (already fresh)."""
-    from insconv.data.scannet import ScanNetFrames, read_scannet_mesh
+    from insconv.data.scannet import read_scannet_mesh, scan_frames
 
     scan_dir = Path(scan_dir)
     out = Path(out_root) / scan_dir.name
@@ -288,9 +289,12 @@ def preprocess_scannet_scan(
         return "skipped"
     mesh = read_scannet_mesh(scan_dir, label_map, labels=labels)
     seq = None
-    if params.reconstruct and (scan_dir / "pose").is_dir():
-        seq = ScanNetFrames(scan_dir, frame_step=params.frame_step, max_frames=params.max_frames,
-                            skip_invalid_poses=True, label_map=label_map)  # fmt: skip
+    if params.reconstruct:  # exported frames, else the .sens stream, else a mesh-only cache
+        seq = scan_frames(scan_dir, frame_step=params.frame_step, max_frames=params.max_frames,
+                          skip_invalid_poses=True, label_map=label_map)  # fmt: skip
+        if seq is None:
+            warnings.warn(f"{scan_dir}: no frames (no pose/ folder, no {scan_dir.name}.sens): "
+                          "mesh-only cache, no partial scenes", stacklevel=2)  # fmt: skip
     tol = params.recon_config().label_tolerance * params.voxel_size
     build_scene_cache(out, mesh.to_scene(), params, seq, mesh.labeler(tol) if labels else None,
                       {"source": str(scan_dir)})  # fmt: skip

@@ -265,6 +265,10 @@ def read_scannet_mesh(
                 ) from None
             if oid < 0:
                 raise ValueError(f"{files['aggregation']}: segGroups[{gi}] field 'objectId' is negative")
+            unknown = np.setdiff1d(segs, uniq)
+            if unknown.size:
+                raise ValueError(f"{files['aggregation']}: segGroups[{gi}] field 'segments' names segment ids "
+                                 f"not in {files['segs'].name}: {unknown[:5].tolist()}")  # fmt: skip
             member = np.isin(uniq, segs)[inv]
             obj[member] = oid
             if label_map is not None:
@@ -406,15 +410,18 @@ class ScanNetFrames(FrameSequence):
     def has_labels(self) -> bool:
         return self._has_labels
 
+    def frame_id(self, i: int) -> int:
+        return self.ids[self._index(i)]
+
     def pose(self, i: int) -> np.ndarray:
-        fid = self.ids[self._index(i)]
+        fid = self.frame_id(i)
         m = self._poses.get(fid)
         if m is None:
             m = read_matrix(self._pose_path(fid), field="pose")
         return check_pose(m, str(self._pose_path(fid)))
 
     def frame(self, i: int) -> Frame:
-        fid = self.ids[self._index(i)]
+        fid = self.frame_id(i)
         dpath = self._depth_path(fid)
         d = read_image(dpath, "depth")
         if d.ndim != 2:
@@ -429,22 +436,23 @@ class ScanNetFrames(FrameSequence):
         color = read_image(cpath, "color")
         if color.ndim != 3 or color.shape[2] < 3:
             raise ValueError(f"{cpath}: field 'color' must be an RGB image")
-        color = _resize(color[..., :3], self.width, self.height, Image.BILINEAR)
+        color = resize_image(color[..., :3], self.width, self.height, Image.BILINEAR)
         sem = inst = None
         if self._has_labels:
             lpath = self.dir / "label-filt" / f"{fid}.png"
-            lab = _resize(read_image(lpath, "label").astype(np.int64), self.width, self.height, Image.NEAREST)
+            lab = resize_image(read_image(lpath, "label").astype(np.int64), self.width, self.height, Image.NEAREST)
             if self.label_map is not None:
                 lab = self.label_map.ids_to_nyu40(lab)
             sem = nyu40_to_scannet20(_check_nyu40(lab, lpath, "label"))
             ipath = self.dir / "instance-filt" / f"{fid}.png"
             if ipath.is_file():
-                inst = _resize(read_image(ipath, "instance").astype(np.int64), self.width, self.height, Image.NEAREST)
+                inst = resize_image(read_image(ipath, "instance").astype(np.int64), self.width, self.height, Image.NEAREST)
                 inst = np.where(np.isin(sem, THING_CLASSES), inst, 0)
         return check_frame(Frame(color, depth, sem, inst), self.width, self.height, str(dpath))
 
 
-def _resize(a: np.ndarray, w: int, h: int, resample: int) -> np.ndarray:
+def resize_image(a: np.ndarray, w: int, h: int, resample: int) -> np.ndarray:
+    """``a`` ([H,W] or [H,W,C] uint8, or int64 labels) resampled to ``w`` x ``h`` with PIL's ``resample``."""
     if a.shape[:2] == (h, w):
         return a
     if a.dtype == np.int64:
@@ -737,9 +745,30 @@ class ScanNetDataset:
     def scene(self, name: str, **kw: Any) -> Scene:
         return self.mesh(name, **kw).to_scene()
 
-    def frames(self, name: str, **kw: Any) -> ScanNetFrames:
+    def frames(self, name: str, **kw: Any) -> FrameSequence:
         kw.setdefault("label_map", self.label_map)
-        return ScanNetFrames(self.scan_dir(name), **kw)
+        seq = scan_frames(self.scan_dir(name), **kw)
+        if seq is None:
+            d = self.scan_dir(name)
+            raise ValueError(f"{d}: no frames (neither exported pose/ color/ depth/ folders nor {d.name}.sens)")
+        return seq
+
+
+def scan_frames(scan_dir: str | Path, frame_step: int = 1, max_frames: int | None = None,
+                skip_invalid_poses: bool = False, label_map: LabelMap | None = None) -> FrameSequence | None:
+    """The posed RGB-D frames of a scan folder: its exported frames (``pose/``, ``color/``,
+    ``depth/``, ``intrinsic/``; with labels when ``label-filt/`` exists) when present, else its
+    ``<scene>.sens`` stream (no labels), else None."""
+    from insconv.data.sens import SensFrames  # sens builds on this module (resize_image)
+
+    scan_dir = Path(scan_dir)
+    if (scan_dir / "pose").is_dir():
+        return ScanNetFrames(scan_dir, frame_step=frame_step, max_frames=max_frames,
+                             skip_invalid_poses=skip_invalid_poses, label_map=label_map)  # fmt: skip
+    sens = scan_dir / f"{scan_dir.name}.sens"
+    if sens.is_file():
+        return SensFrames(sens, frame_step=frame_step, max_frames=max_frames, skip_invalid_poses=skip_invalid_poses)
+    return None
 
 
 def read_split(root: str | Path, split: str) -> list[str]:

@@ -204,6 +204,10 @@ class FrameSequence(ABC):
         for i in range(len(self)):
             yield self.pose(i), self.frame(i)
 
+    def frame_id(self, i: int) -> int:
+        """The file id of frame ``i`` (its number in the source; ``i`` unless subsampled)."""
+        return self._index(i)
+
     def _index(self, i: int) -> int:
         n = len(self)
         if not -n <= i < n:

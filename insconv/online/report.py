@@ -225,10 +225,22 @@ def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str
     if any(r.drift() for r in runs.values()):
         md.append("\n## Error against a full forward (drift; refresh resets it)\n")
         md.append(md_table(DRIFT_HEADERS, drift_rows(runs), digits=3))
-    skipped = [(k, s.name, f["frame"], f["reason"]) for k, r in runs.items() for s in r.results for f in s.skipped]
-    md.append(f"\n## Skipped frames: {len(skipped)}\n")
-    if skipped:
-        md.append(md_table(["method", "scene", "frame", "reason"], skipped))
+    scenes_skipped = first.skipped_scenes if first is not None else {}
+    if scenes_skipped:
+        md.append(f"\n## Skipped scenes: {len(scenes_skipped)}\n")
+        md.append(md_table(["scene", "reason"], list(scenes_skipped.items())))
+    frames_skipped: dict[tuple[str, int], dict[str, Any]] = {}  # (scene, frame) -> file, reason, methods
+    for k, r in runs.items():
+        for sr in r.results:
+            for f in sr.skipped:
+                row = frames_skipped.setdefault((sr.name, f["frame"]), {"file": f.get("file", f["frame"]),
+                                                                        "reason": f["reason"], "methods": []})  # fmt: skip
+                row["methods"].append(k)
+    md.append(f"\n## Skipped frames: {len(frames_skipped)}\n")
+    if frames_skipped:
+        rows = [(scene, frame, v["file"], "all" if len(v["methods"]) == len(runs) else ", ".join(v["methods"]), v["reason"])
+                for (scene, frame), v in frames_skipped.items()]  # fmt: skip
+        md.append(md_table(["scene", "frame", "file", "methods", "reason"], rows))
     mem = []
     for k, r in runs.items():
         for s in r.results:

@@ -9,7 +9,10 @@ the final scene is evaluated at the end. :class:`SceneEvaluator` accumulates sce
 data-set level numbers (mIoU / mAcc / per-class IoU from one confusion matrix, ScanNet AP).
 
 Sequences come from a ScanNet v2 layout root (real ScanNet or our synthetic rooms written in
-that layout) via :func:`dataset_sequences`.
+that layout) via :func:`dataset_sequences`, as :class:`SceneSource` entries read when their turn
+comes: a scene whose files cannot be read is skipped with a :class:`SkippedSceneWarning` naming
+the file and field, counted, and the run goes on with the next one (memory holds one scene's
+mesh at a time).
 """
 
 from __future__ import annotations
@@ -43,6 +46,10 @@ class SkippedFrameWarning(UserWarning):
     """A frame was skipped (unreadable, non-finite or non-rigid pose, no valid depth)."""
 
 
+class SkippedSceneWarning(UserWarning):
+    """A scene was skipped (its mesh, annotations or frames could not be read)."""
+
+
 @dataclass
 class SequenceInput:
     """One sequence to run: frames, optional ground-truth label transfer, optional mesh.
@@ -58,6 +65,15 @@ class SequenceInput:
     mesh_vertices: np.ndarray | None = None
 
 
+@dataclass
+class SceneSource:
+    """A sequence read when its turn comes: ``load()`` -> :class:`SequenceInput`, raising
+    ``ValueError`` naming the file and field when the scene's files cannot be read."""
+
+    name: str
+    load: Callable[[], SequenceInput]
+
+
 def dataset_sequences(
     root: str | Path,
     split: str | None = "val",
@@ -66,8 +82,9 @@ def dataset_sequences(
     max_frames: int | None = None,
     label_tolerance: float = 0.1,
     labels: bool = True,
-) -> Iterator[SequenceInput]:
-    """Sequences of a ScanNet v2 layout root (``scans/<scene>/{color,depth,pose,intrinsic}``).
+    require_mesh: bool = False,
+) -> list[SceneSource]:
+    """Sequences of a ScanNet v2 layout root (``scans/<scene>/``: exported frames or ``<scene>.sens``).
 
     Args:
         root: data set folder; split: split file to read (``None``: every scan found).
@@ -76,8 +93,11 @@ def dataset_sequences(
         label_tolerance: maximum voxel-to-mesh distance (m) for ground-truth label transfer.
         labels: transfer ground truth from the labelled mesh; False for unlabelled scans (the
             mesh, when present, is still read for the submission export).
+        require_mesh: a scene without a readable mesh fails to load (the submission export
+            needs it) instead of running without one.
 
-    Raises ``ValueError`` (naming the folder) for a missing root, split file or scan folder.
+    Raises ``ValueError`` (naming the folder) for a missing root or split file; a scene's own
+    files are read by its source's ``load()``.
     """
     from insconv.data.scannet import ScanNetDataset
 
@@ -85,7 +105,8 @@ def dataset_sequences(
     names = list(scenes) if scenes else list(ds)
     if not names:
         raise ValueError(f"{root}: no scenes in split {split!r}")
-    for name in names:
+
+    def load(name: str) -> SequenceInput:
         frames = ds.frames(name, frame_step=frame_step, max_frames=max_frames)
         labeler = vertices = None
         if labels:
@@ -95,9 +116,17 @@ def dataset_sequences(
         else:
             try:
                 vertices = ds.mesh(name, labels=False).vertices
-            except ValueError:  # exported frames without a mesh: no submission export
-                vertices = None
-        yield SequenceInput(name, frames, labeler, vertices)
+            except ValueError as e:  # exported frames without a mesh: no submission export
+                if require_mesh:
+                    raise ValueError(f"{e} (the submission export needs the scene's mesh)") from None
+        return SequenceInput(name, frames, labeler, vertices)
+
+    return [SceneSource(name, lambda name=name: load(name)) for name in names]
+
+
+def load_sequence(item: SequenceInput | SceneSource) -> SequenceInput:
+    """``item`` itself, or its source loaded."""
+    return item.load() if isinstance(item, SceneSource) else item
 
 
 # ---------------------------------------------------------------------------------- metrics
@@ -315,13 +344,14 @@ def run_interleaved(pipelines: Mapping[str, OnlinePipeline], seq: SequenceInput,
         it = bar
     t0 = time.perf_counter()
     for i in it:
-        where = f"{seq.name} frame {i}"
+        fid = frames.frame_id(i)
+        where = f"{seq.name} frame {i}" + (f" (file {fid})" if fid != i else "")
         try:
             pose, fr = frames.pose(i), frames.frame(i)
         except (ValueError, OSError) as e:
             warnings.warn(f"skipping {where}: {e}", SkippedFrameWarning, stacklevel=2)
             for res in results.values():
-                res.skipped.append({"frame": i, "reason": str(e)})
+                res.skipped.append({"frame": i, "file": fid, "reason": str(e)})
             continue
         for label, pipe in pipelines.items():
             res = results[label]
@@ -330,7 +360,7 @@ def run_interleaved(pipelines: Mapping[str, OnlinePipeline], seq: SequenceInput,
             except ValueError as e:
                 if label == next(iter(pipelines)):
                     warnings.warn(f"skipping {where}: {e}", SkippedFrameWarning, stacklevel=2)
-                res.skipped.append({"frame": i, "reason": str(e)})
+                res.skipped.append({"frame": i, "file": fid, "reason": str(e)})
                 continue
             rec = pipe.process(fr.depth, fr.color, frames.intrinsic, pose, i, where)
             _record(res, rec, pipe, st, i)
@@ -426,6 +456,7 @@ class MethodRun:
     metrics: dict[str, Any]
     timing: dict[str, Any]
     skipped: int
+    skipped_scenes: dict[str, str] = field(default_factory=dict)  # scene -> why it was not run
 
     def curve(self) -> list[dict[str, Any]]:
         """Per-frame metrics averaged over sequences at equal processed-frame counts (per-class
@@ -454,6 +485,7 @@ class MethodRun:
             "metrics": self.metrics,
             "timing": self.timing,
             "skipped": self.skipped,
+            "skipped_scenes": self.skipped_scenes,
             "curve": self.curve(),
             "drift": self.drift(),
             "sequences": [r.summary() for r in self.results],
@@ -462,37 +494,51 @@ class MethodRun:
 
 def run_methods(
     pipelines: Mapping[str, Callable[[], OnlinePipeline]],
-    sequences: Sequence[SequenceInput],
+    sequences: Sequence[SequenceInput | SceneSource],
     settings: RunSettings | None = None,
-    on_result: Callable[[SequenceResult, OnlinePipeline], None] | None = None,
+    on_result: Callable[[SequenceResult, OnlinePipeline, SequenceInput], None] | None = None,
 ) -> dict[str, MethodRun]:
     """Run every method on every sequence, the methods interleaved frame by frame.
 
     Args:
         pipelines: ``{label: factory}``; each factory makes the method's pipeline (one per
             method, reused across sequences; pipelines must not share incremental state).
-        sequences: the sequences.
+        sequences: the sequences, or sources read one at a time when their turn comes; a
+            source that fails to load is skipped with a :class:`SkippedSceneWarning` and
+            listed in every method's ``skipped_scenes`` (ValueError when all fail).
         settings: run settings shared by all.
-        on_result: called after each sequence and method (e.g. to write PLY / submission files).
+        on_result: called after each sequence and method with the result, the pipeline and the
+            sequence (e.g. to write PLY / submission files).
     """
     st = settings or RunSettings()
     pipes = {label: make() for label, make in pipelines.items()}
     evs = {label: SceneEvaluator(min_region_size=st.min_region_size) for label in pipes}
     results: dict[str, list[SequenceResult]] = {label: [] for label in pipes}
+    failed: dict[str, str] = {}
     outer: Any = None
     if st.progress and len(sequences) > 1:
         from tqdm import tqdm
 
         outer = tqdm(sequences, desc="sequences", unit="seq")
-    for seq in outer if outer is not None else sequences:
+    for item in outer if outer is not None else sequences:
+        try:
+            seq = load_sequence(item)
+        except (ValueError, OSError) as e:
+            failed[item.name] = str(e)
+            warnings.warn(f"skipping scene {item.name}: {e}", SkippedSceneWarning, stacklevel=2)
+            continue
         for label, res in run_interleaved(pipes, seq, st, position=1 if outer is not None else 0).items():
             if res.prediction is not None:
                 evs[label].add(res.prediction)
             if on_result is not None:
-                on_result(res, pipes[label])
+                on_result(res, pipes[label], seq)
             results[label].append(res)
+        del seq  # one scene's mesh and frames at a time
+    if sequences and len(failed) == len(sequences):
+        raise ValueError(f"every scene failed to load ({len(failed)}): "
+                         + "; ".join(f"{n}: {why}" for n, why in failed.items()))  # fmt: skip
     return {
         label: MethodRun(label, rs, evs[label].compute(), timing_summary([r for res in rs for r in res.records]),
-                         sum(len(r.skipped) for r in rs))
+                         sum(len(r.skipped) for r in rs), dict(failed))
         for label, rs in results.items()
     }

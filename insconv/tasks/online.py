@@ -23,7 +23,7 @@ from insconv.models import InsConvNet
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
 from insconv.online.runner import (
     RunSettings,
-    SequenceInput,
+    SceneSource,
     dataset_sequences,
     parse_method,
     run_methods,
@@ -102,16 +102,18 @@ def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None 
 
 
 def sequences_from_cfg(cfg: DictConfig, split: str | None = None, max_frames: int | None = None,
-                       frame_step: int | None = None, scenes: list[str] | None = None) -> list[SequenceInput]:
-    """The sequences of ``cfg.data`` (ScanNet v2 layout root); arguments override it."""
+                       frame_step: int | None = None, scenes: list[str] | None = None) -> list[SceneSource]:
+    """The sequences of ``cfg.data`` (ScanNet v2 layout root), each read when its turn comes;
+    arguments override the config. With ``online.outputs.submission`` a scene needs its mesh."""
     d = cfg.data
-    return list(dataset_sequences(
+    return dataset_sequences(
         d.root, split if split is not None else d.split, scenes=scenes or d.get("scenes"),
         frame_step=frame_step or d.get("frame_step", 1),
         max_frames=max_frames if max_frames is not None else d.get("max_frames"),
         label_tolerance=d.get("label_tolerance", 0.1),
         labels=bool(cfg.online.eval.labels),
-    ))  # fmt: skip
+        require_mesh=bool(cfg.online.outputs.submission),
+    )  # fmt: skip
 
 
 def settings_from_cfg(cfg: DictConfig, out_dir: Path) -> RunSettings:
@@ -156,13 +158,9 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
     out_dir = output_dir(cfg)
     oc = cfg.online
     seqs = sequences_from_cfg(cfg)
-    no_mesh = [s.name for s in seqs if s.mesh_vertices is None]
-    if oc.outputs.submission and no_mesh:
-        raise ValueError(f"online.outputs.submission=true needs each scene's mesh (scans/<scene>/<scene>_vh_clean_2.ply "
-                         f"under {cfg.data.root}), missing or unreadable for: {', '.join(no_mesh)}")
     voxel = float(oc.reconstruction.voxel_size)
 
-    def on_result(res, pipe: OnlinePipeline) -> None:
+    def on_result(res, pipe: OnlinePipeline, seq) -> None:
         from insconv.online.report import write_prediction_plys
         from insconv.online.runner import export_submission
 
@@ -172,7 +170,6 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
         if oc.outputs.ply:
             write_prediction_plys(res.prediction, voxel, out_dir / "ply" / tag, res.name)
         if oc.outputs.submission:
-            seq = next(s for s in seqs if s.name == res.name)
             export_submission(res, seq.mesh_vertices, voxel, out_dir / "submission" / tag)
 
     make = pipeline_factory(cfg)

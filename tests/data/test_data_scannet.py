@@ -198,6 +198,10 @@ def test_corrupt_aggregation(scan):
     f.write_text(json.dumps({"sceneId": "x"}))
     with pytest.raises(ValueError, match=rf"{f.name}: missing field 'segGroups'"):
         read_scannet_mesh(scan)
+    f.write_text(json.dumps({"segGroups": [{"objectId": 0, "segments": [0, 987654], "label": "chair"}]}))
+    with pytest.raises(ValueError, match=rf"{f.name}: segGroups\[0\] field 'segments' names segment ids not in "
+                                         rf".*segs\.json: \[987654\]"):  # fmt: skip
+        read_scannet_mesh(scan)
 
 
 def test_bad_tsv(tmp_path):

@@ -169,13 +169,17 @@ def test_unlabelled_scans_give_predictions_without_metrics(tmp_path):
     sem = read_semantic_submission(out / "submission" / "ins_np_unc" / "semantic" / f"{SCENE}.txt", num_vertices=nv)
     assert sem.shape == (nv,)
 
-    # exported frames without a mesh: predictions still, a submission refused before any work
+    # exported frames without a mesh: predictions still, a submission skips the scene, naming why
+    from insconv.online.runner import SkippedSceneWarning
+
     for f in scan.glob("*.ply"):
         f.unlink()
-    with pytest.raises(ValueError, match=f"needs each scene's mesh .* missing or unreadable for: {SCENE}"):
+    with pytest.warns(SkippedSceneWarning), pytest.raises(
+            ValueError, match=f"every scene failed to load \\(1\\): {SCENE}: .*_vh_clean_2.ply: missing file "
+                              "\\(the submission export needs the scene's mesh\\)"):  # fmt: skip
         run(_cfg(root, tmp_path / "refused", ["ins_np+unc"], "online.eval.labels=false",
                  "online.outputs.submission=true"))
-    assert not (tmp_path / "refused").exists()
+    assert not (tmp_path / "refused" / "metrics.json").exists()
     run(_cfg(root, tmp_path / "plain", ["ins_np+unc"], "online.eval.labels=false"))
     assert (tmp_path / "plain" / "ply" / "ins_np_unc" / f"{SCENE}_semantic.ply").is_file()
     with pytest.raises(ValueError, match="_vh_clean_2.ply: missing file"):  # ground truth needs the mesh
@@ -242,7 +246,65 @@ def test_bad_frames_are_skipped_with_a_warning_and_counted(tmp_path):
         seq = m["sequences"][0]
         assert [s["frame"] for s in seq["skipped_frames"]] == [1, 2, 4, 5]
         assert seq["processed"] == 2 and seq["final"]["miou"] is not None
-    assert "Skipped frames: 8" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "Skipped frames: 4" in report  # one row per frame, not one per frame and method
+    assert "| scene0000_00 | 2 | 2 | all |" in report
+
+
+def test_skipped_frames_are_named_by_their_file_id(tmp_path):
+    root = tmp_path / "ds"
+    scan = write_tiny_dataset(root, n=8)
+    (scan / "depth" / "4.png").unlink()  # with frame_step 2, file 4 is the sequence's frame 2
+    out = tmp_path / "out"
+    with pytest.warns(SkippedFrameWarning, match=r"scene0000_00 frame 2 \(file 4\)"):
+        summary = run(_cfg(root, out, ["ins_np+unc"], "data.frame_step=2"))
+    assert summary["methods"]["ins_np+unc"]["sequences"][0]["skipped_frames"][0]["file"] == 4
+    assert "| scene0000_00 | 2 | 4 | all |" in (out / "report.md").read_text()
+
+
+def test_bad_scenes_are_skipped_and_the_batch_goes_on(tmp_path):
+    """One good and three bad scenes: the good scene's results and three named skips."""
+    import shutil
+
+    from data.roomkit import write_tiny_scan
+
+    from insconv.data.scannet import scan_files, write_split
+    from insconv.online.runner import SkippedSceneWarning
+
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=3)
+    bad = {"scene0001_00": "truncated", "scene0002_00": "segments", "scene0003_00": "no frames"}
+    for i, name in enumerate(bad, start=1):
+        write_tiny_scan(root, name, seed=i, n=3)
+    files = {name: scan_files(root / "scans" / name) for name in bad}
+    ply = files["scene0001_00"]["mesh"]
+    ply.write_bytes(ply.read_bytes()[: ply.stat().st_size // 2])
+    agg = files["scene0002_00"]["aggregation"]
+    data = json.loads(agg.read_text())
+    del data["segGroups"][0]["segments"]
+    agg.write_text(json.dumps(data))
+    for sub in ("pose", "color", "depth", "intrinsic"):
+        shutil.rmtree(root / "scans" / "scene0003_00" / sub)
+    write_split(root, "val", [SCENE, *bad])
+    out = tmp_path / "out"
+    with pytest.warns(SkippedSceneWarning) as rec:
+        summary = run(_cfg(root, out, ["ins_np+unc", "full"]))
+    msgs = {m.split(":")[0]: m for m in (str(w.message) for w in rec)}
+    assert set(msgs) == {f"skipping scene {n}" for n in bad}
+    assert "_vh_clean_2.ply" in msgs["skipping scene scene0001_00"]
+    assert "segments" in msgs["skipping scene scene0002_00"]
+    assert "no frames" in msgs["skipping scene scene0003_00"]
+    for label in ("ins_np+unc", "full"):
+        m = summary["methods"][label]
+        assert [s["scene"] for s in m["sequences"]] == [SCENE] and m["metrics"]["miou"] is not None
+        assert set(m["skipped_scenes"]) == set(bad)
+    report = (out / "report.md").read_text()
+    assert "Skipped scenes: 3" in report and "| scene0002_00 |" in report
+    assert set(json.loads((out / "metrics.json").read_text())["methods"]["full"]["skipped_scenes"]) == set(bad)
+    # every scene bad: a clear error, not an empty report
+    write_split(root, "val", list(bad))
+    with pytest.warns(SkippedSceneWarning), pytest.raises(ValueError, match="every scene failed to load \\(3\\)"):
+        run(_cfg(root, tmp_path / "out2", ["full"]))
 
 
 def test_stage_settings_of_the_config_reach_the_pipeline(tmp_path):
@@ -343,3 +405,23 @@ def test_scene_metrics_score_masks_with_and_without_their_labels():
     assert m["ap50"] == pytest.approx(12.5)
     # class-agnostic: both masks are hits
     assert m["ap50_any"] == pytest.approx(100.0) and m["ap_any"] == pytest.approx(100.0)
+
+
+def test_a_sens_only_scan_runs_online_like_its_exported_frames(tmp_path):
+    """A download with only ``<scene>.sens`` (no exported frames) gives the exported run's results."""
+    from data.senskit import sens_only_copy
+
+    exported = tmp_path / "exported"
+    scan = write_tiny_dataset(exported, n=4)
+    sens_root = tmp_path / "sens"
+    sens_only_copy(scan, sens_root / "scans" / SCENE)
+    (sens_root / "scannetv2_val.txt").write_text((exported / "scannetv2_val.txt").read_text())
+    assert not (sens_root / "scans" / SCENE / "pose").exists()
+    res = {}
+    for name, root in (("exported", exported), ("sens", sens_root)):
+        run(_cfg(root, tmp_path / f"out_{name}", ["ins_np+unc"]))
+        res[name] = json.loads((tmp_path / f"out_{name}" / "metrics.json").read_text())["methods"]["ins_np+unc"]
+    assert res["sens"]["timing"]["frames"] == res["exported"]["timing"]["frames"] == 4
+    for key in ("miou", "macc", "oacc", "ap50"):
+        assert res["sens"]["metrics"][key] == pytest.approx(res["exported"]["metrics"][key], abs=0.5), key
+    assert res["sens"]["sequences"][0]["memory"][-1]["voxels"] == res["exported"]["sequences"][0]["memory"][-1]["voxels"]
