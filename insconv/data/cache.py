@@ -45,6 +45,10 @@ META = "meta.json"
 _POINT_FILES = {"coord": "coords", "color": "colors", "normal": "normals", "segment20": "semantic", "instance": "instance"}
 _VOXEL_EXTRA = {"grid": "grid", "tsdf": "tsdf", "weight": "weight"}
 _DISK_DTYPES = {"segment20": np.int16, "instance": np.int32}
+FAR_FROM_MESH_WARN = 0.1
+"""Share of reconstructed voxels farther than the label tolerance from the mesh above which
+preprocessing warns (real and synthetic scans: 1-2 %; a depth scale, intrinsic or pose error
+puts most of the reconstruction off the mesh)."""
 
 
 @dataclass
@@ -155,6 +159,8 @@ def write_scene_cache(
             new_per_frame_median=float(np.median(recon.new_counts)),
             new_per_frame_p90=float(np.percentile(recon.new_counts, 90)),
             seconds_per_frame=float(recon.seconds_per_frame.mean()),
+            skipped_frames=recon.skipped,
+            far_from_mesh=recon.stats.get("far_from_mesh"),
         )
     meta = {"version": CACHE_VERSION, "name": scene.name, "params": params.to_json(), "stats": stats}
     meta.update(extra_meta or {})
@@ -257,17 +263,25 @@ def build_scene_cache(
     the cache folder for `scene` (the mesh-vertex scene)."""
     recon = first = None
     if params.reconstruct and sequence is not None:
-        firsts: list[np.ndarray] = []
+        firsts: list[tuple[int, np.ndarray]] = []
 
-        def on_frame(cs):
-            firsts.append(pack_grid(cs.new))
+        def on_frame(i, cs):
+            firsts.append((i, pack_grid(cs.new)))
 
         recon = reconstruct_sequence(sequence, params.recon_config(), labeler, params.levels,
                                      name=scene.name, on_frame=on_frame)  # fmt: skip
         keys = pack_grid(recon.complete.grid)
         first = np.full(len(keys), -1, np.int32)
-        for t, k in enumerate(firsts):
+        for t, k in firsts:
             first[np.searchsorted(keys, k)] = t
+        if labeler is not None and len(recon.complete):
+            tol = params.recon_config().label_tolerance * params.voxel_size
+            far = float((labeler(recon.complete.coords.astype(np.float32))[2] > tol).mean())
+            recon.stats["far_from_mesh"] = far
+            if far > FAR_FROM_MESH_WARN:
+                warnings.warn(f"{scene.name}: {100 * far:.1f} % of the reconstructed voxels lie more than "
+                              f"{tol:.3f} m from the labelled mesh and are labelled ignore (usually 1-2 %): "
+                              "check the depth scale, the intrinsics and the pose convention", stacklevel=2)  # fmt: skip
     return write_scene_cache(folder, scene, params, recon, first, extra_meta)
 
 
@@ -291,7 +305,7 @@ def preprocess_scannet_scan(
     seq = None
     if params.reconstruct:  # exported frames, else the .sens stream, else a mesh-only cache
         seq = scan_frames(scan_dir, frame_step=params.frame_step, max_frames=params.max_frames,
-                          skip_invalid_poses=True, label_map=label_map)  # fmt: skip
+                          label_map=label_map)  # fmt: skip
         if seq is None:
             warnings.warn(f"{scan_dir}: no frames (no pose/ folder, no {scan_dir.name}.sens): "
                           "mesh-only cache, no partial scenes", stacklevel=2)  # fmt: skip

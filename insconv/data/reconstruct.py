@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -27,8 +28,10 @@ from insconv.data.labels import IGNORE_INDEX
 from insconv.data.scene import (
     FrameSequence,
     Scene,
+    SkippedFrameWarning,
     check_intrinsic,
     check_pose,
+    frame_label,
 )
 
 _CPU = o3c.Device("CPU:0")
@@ -523,7 +526,8 @@ class ReconstructionResult:
 
     complete: voxel Scene after all frames; partials: level -> voxel Scene after that prefix;
     prefix: level -> number of frames; new_counts / changed_counts: int64 [T] per frame;
-    seconds_per_frame: float64 [T] integration + change-set time.
+    seconds_per_frame: float64 [T] integration + change-set time (0 for skipped frames);
+    skipped: ``{frame, file, reason}`` of every frame that could not be integrated.
     """
 
     complete: Scene
@@ -533,6 +537,19 @@ class ReconstructionResult:
     changed_counts: np.ndarray
     seconds_per_frame: np.ndarray
     stats: dict = field(default_factory=dict)
+    skipped: list[dict] = field(default_factory=list)
+
+
+def check_frame_input(depth: np.ndarray, pose: np.ndarray, config: ReconstructionConfig, where: str) -> None:
+    """Raise ``ValueError`` naming ``where`` for a pose that is not a finite rigid 4x4 transform
+    (:func:`~insconv.data.scene.check_pose`) or a frame without valid depth."""
+    check_pose(pose, where)
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"{where}: depth must be [H, W], got {list(d.shape)}")
+    valid = np.isfinite(d) & (d >= config.depth_min) & (d <= config.depth_max)
+    if not bool(valid.any()):
+        raise ValueError(f"{where}: no valid depth in [{config.depth_min}, {config.depth_max}] m")
 
 
 def reconstruct_sequence(
@@ -541,13 +558,17 @@ def reconstruct_sequence(
     labeler: Labeler | None = None,
     levels: Sequence[float] = (),
     name: str | None = None,
-    on_frame: Callable[[ChangeSet], None] | None = None,
+    on_frame: Callable[[int, ChangeSet], None] | None = None,
     progress: bool = False,
 ) -> ReconstructionResult:
     """Integrate every frame of `sequence`; extract partial scenes after the prefixes `levels`.
 
-    `on_frame` receives each frame's `ChangeSet`. Partial scenes are subsets of the complete one
-    by construction (the surface-voxel set only grows) and share its grid.
+    A frame that cannot be read or used (missing or corrupt file, non-finite or non-rigid pose,
+    no valid depth; :func:`check_frame_input`) is skipped with a :class:`SkippedFrameWarning`
+    naming it and recorded in ``skipped`` (the online runner's rule); ValueError when every
+    frame is skipped. `on_frame` receives each integrated frame's index and `ChangeSet`.
+    Partial scenes are subsets of the complete one by construction (the surface-voxel set only
+    grows) and share its grid.
     """
     n = len(sequence)
     if n == 0:
@@ -565,18 +586,29 @@ def reconstruct_sequence(
         from tqdm import tqdm
 
         it = tqdm(it, desc=f"reconstruct {name}", unit="frame", leave=False)
+    skipped: list[dict] = []
     for i in it:
-        pose, fr = sequence.pose(i), sequence.frame(i)
-        t0 = time.perf_counter()
-        cs = rec.integrate(fr.depth, fr.color, sequence.intrinsic, pose, where=f"{name} frame {i}")
-        secs[i] = time.perf_counter() - t0
-        new_c[i], chg_c[i] = int(cs.is_new.sum()), int((~cs.is_new).sum())
-        if on_frame is not None:
-            on_frame(cs)
+        fid = sequence.frame_id(i)
+        where = frame_label(name, i, fid)
+        try:
+            pose, fr = sequence.pose(i), sequence.frame(i)
+            check_frame_input(fr.depth, pose, rec.config, where)
+        except (ValueError, OSError) as e:
+            warnings.warn(f"skipping {where}: {e}", SkippedFrameWarning, stacklevel=2)
+            skipped.append({"frame": i, "file": fid, "reason": str(e)})
+        else:
+            t0 = time.perf_counter()
+            cs = rec.integrate(fr.depth, fr.color, sequence.intrinsic, pose, where=where)
+            secs[i] = time.perf_counter() - t0
+            new_c[i], chg_c[i] = int(cs.is_new.sum()), int((~cs.is_new).sum())
+            if on_frame is not None:
+                on_frame(i, cs)
         if i + 1 in at and i + 1 < n:
             s = rec.extract(name=name)
             for lv in at[i + 1]:
                 partials[lv] = s
+    if len(skipped) == n:
+        raise ValueError(f"sequence {name!r}: every frame skipped ({n}); first: {skipped[0]['reason']}")
     complete = rec.extract(name=name)
     for lv in at.get(n, []):
         partials[lv] = complete
@@ -588,6 +620,7 @@ def reconstruct_sequence(
         changed_counts=chg_c,
         seconds_per_frame=secs,
         stats={"frames": n, "voxels": len(complete)},
+        skipped=skipped,
     )
 
 

@@ -336,8 +336,6 @@ class ScanNetFrames(FrameSequence):
         scene_dir: the scan folder.
         frame_step: keep every k-th exported frame.
         max_frames: keep at most this many (after the step).
-        skip_invalid_poses: drop frames whose pose is non-finite (real ScanNet has some);
-            otherwise such a pose raises ValueError when read.
         label_map: maps 2D ScanNet label ids -> NYU40 when given, else PNG values are NYU40 ids.
         depth_shift: depth PNG units per metre.
     """
@@ -347,7 +345,6 @@ class ScanNetFrames(FrameSequence):
         scene_dir: str | Path,
         frame_step: int = 1,
         max_frames: int | None = None,
-        skip_invalid_poses: bool = False,
         label_map: LabelMap | None = None,
         depth_shift: float = 1000.0,
     ) -> None:
@@ -364,18 +361,6 @@ class ScanNetFrames(FrameSequence):
         )
         # a frame with any of its files: one that lacks another is reported when read
         ids = sorted(set().union(*(_frame_ids(self.dir / sub, ext) for sub, ext in FRAME_FILES)))
-        self._poses: dict[int, np.ndarray] = {}
-        if skip_invalid_poses:
-            keep = []
-            for i in ids:
-                if not self._pose_path(i).is_file():  # a missing file, not an invalid pose
-                    keep.append(i)
-                    continue
-                m = read_matrix(self._pose_path(i), field="pose")
-                if np.isfinite(m).all():
-                    self._poses[i] = m
-                    keep.append(i)
-            ids = keep
         ids = ids[::frame_step]
         if max_frames is not None:
             ids = ids[:max_frames]
@@ -415,10 +400,7 @@ class ScanNetFrames(FrameSequence):
 
     def pose(self, i: int) -> np.ndarray:
         fid = self.frame_id(i)
-        m = self._poses.get(fid)
-        if m is None:
-            m = read_matrix(self._pose_path(fid), field="pose")
-        return check_pose(m, str(self._pose_path(fid)))
+        return check_pose(read_matrix(self._pose_path(fid), field="pose"), str(self._pose_path(fid)))
 
     def frame(self, i: int) -> Frame:
         fid = self.frame_id(i)
@@ -755,7 +737,7 @@ class ScanNetDataset:
 
 
 def scan_frames(scan_dir: str | Path, frame_step: int = 1, max_frames: int | None = None,
-                skip_invalid_poses: bool = False, label_map: LabelMap | None = None) -> FrameSequence | None:
+                label_map: LabelMap | None = None) -> FrameSequence | None:
     """The posed RGB-D frames of a scan folder: its exported frames (``pose/``, ``color/``,
     ``depth/``, ``intrinsic/``; with labels when ``label-filt/`` exists) when present, else its
     ``<scene>.sens`` stream (no labels), else None."""
@@ -763,11 +745,10 @@ def scan_frames(scan_dir: str | Path, frame_step: int = 1, max_frames: int | Non
 
     scan_dir = Path(scan_dir)
     if (scan_dir / "pose").is_dir():
-        return ScanNetFrames(scan_dir, frame_step=frame_step, max_frames=max_frames,
-                             skip_invalid_poses=skip_invalid_poses, label_map=label_map)  # fmt: skip
+        return ScanNetFrames(scan_dir, frame_step=frame_step, max_frames=max_frames, label_map=label_map)
     sens = scan_dir / f"{scan_dir.name}.sens"
     if sens.is_file():
-        return SensFrames(sens, frame_step=frame_step, max_frames=max_frames, skip_invalid_poses=skip_invalid_poses)
+        return SensFrames(sens, frame_step=frame_step, max_frames=max_frames)
     return None
 
 

@@ -168,6 +168,16 @@ def check_intrinsic(k: Any, where: str) -> np.ndarray:
     return k
 
 
+class SkippedFrameWarning(UserWarning):
+    """A frame was skipped (unreadable, non-finite or non-rigid pose, no valid depth)."""
+
+
+def frame_label(scene: str, index: int, file_id: int) -> str:
+    """How a frame is named in messages: ``<scene> frame <index>``, plus ``(file <id>)`` when
+    the sequence is subsampled and the two differ."""
+    return f"{scene} frame {index}" + (f" (file {file_id})" if file_id != index else "")
+
+
 class FrameSequence(ABC):
     """A reader of posed RGB-D frames.
 

@@ -39,12 +39,12 @@ class SensFrames(FrameSequence):
         path: the ``<scene>.sens`` file.
         frame_step: keep every k-th frame of the stream.
         max_frames: keep at most this many (after the step).
-        skip_invalid_poses: drop frames whose pose is non-finite (real ScanNet has some);
-            otherwise such a pose raises ValueError when read.
+
+    A non-finite pose (real ScanNet has some) raises ValueError naming the frame when read, so
+    the readers of a sequence skip that frame and count it.
     """
 
-    def __init__(self, path: str | Path, frame_step: int = 1, max_frames: int | None = None,
-                 skip_invalid_poses: bool = False) -> None:  # fmt: skip
+    def __init__(self, path: str | Path, frame_step: int = 1, max_frames: int | None = None) -> None:
         self.path = Path(path)
         if frame_step < 1:
             raise ValueError(f"SensFrames {self.path}: argument 'frame_step' must be >= 1")
@@ -66,11 +66,7 @@ class SensFrames(FrameSequence):
                 offsets.append((start, color_bytes, depth_bytes))
                 poses.append(np.asarray(pose, np.float64).reshape(4, 4))
                 f.seek(color_bytes + depth_bytes, io.SEEK_CUR)
-        ids = list(range(self.num_frames))
-        self.skipped_invalid_poses = [i for i in ids if not np.isfinite(poses[i]).all()] if skip_invalid_poses else []
-        if skip_invalid_poses:
-            ids = [i for i in ids if np.isfinite(poses[i]).all()]
-        ids = ids[::frame_step]
+        ids = list(range(self.num_frames))[::frame_step]
         if max_frames is not None:
             ids = ids[:max_frames]
         self.ids = ids

@@ -42,8 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor
-from insconv.data.scene import check_pose
+from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor, check_frame_input
 from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
 from insconv.online.clustering import InstanceClusterer
@@ -571,15 +570,3 @@ class OnlinePipeline:
             gt_instance=self.scene.gt_instance.copy(),
             num_unpredicted=int(unknown.sum()),
         )
-
-
-def check_frame_input(depth: np.ndarray, pose: np.ndarray, config: ReconstructionConfig, where: str) -> None:
-    """Raise ``ValueError`` naming ``where`` for a pose that is not a finite rigid 4x4 transform
-    (:func:`~insconv.data.scene.check_pose`) or a frame without valid depth."""
-    check_pose(pose, where)
-    d = np.asarray(depth)
-    if d.ndim != 2:
-        raise ValueError(f"{where}: depth must be [H, W], got {list(d.shape)}")
-    valid = np.isfinite(d) & (d >= config.depth_min) & (d <= config.depth_max)
-    if not bool(valid.any()):
-        raise ValueError(f"{where}: no valid depth in [{config.depth_min}, {config.depth_max}] m")

@@ -30,7 +30,8 @@ import numpy as np
 import torch
 
 from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
-from insconv.data.scene import FrameSequence
+from insconv.data.reconstruct import check_frame_input
+from insconv.data.scene import FrameSequence, SkippedFrameWarning, frame_label
 from insconv.metrics.instance_ap import InstanceAPEvaluator
 from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
 from insconv.online.pipeline import (
@@ -38,12 +39,7 @@ from insconv.online.pipeline import (
     FrameRecord,
     OnlinePipeline,
     ScenePrediction,
-    check_frame_input,
 )
-
-
-class SkippedFrameWarning(UserWarning):
-    """A frame was skipped (unreadable, non-finite or non-rigid pose, no valid depth)."""
 
 
 class SkippedSceneWarning(UserWarning):
@@ -345,7 +341,7 @@ def run_interleaved(pipelines: Mapping[str, OnlinePipeline], seq: SequenceInput,
     t0 = time.perf_counter()
     for i in it:
         fid = frames.frame_id(i)
-        where = f"{seq.name} frame {i}" + (f" (file {fid})" if fid != i else "")
+        where = frame_label(seq.name, i, fid)
         try:
             pose, fr = frames.pose(i), frames.frame(i)
         except (ValueError, OSError) as e:

@@ -10,6 +10,7 @@ from data.roomkit import write_tiny_scan
 
 from insconv.data.cache import (
     CACHE_VERSION,
+    FAR_FROM_MESH_WARN,
     CacheParams,
     SceneCache,
     dataset_statistics,
@@ -152,3 +153,45 @@ def test_cache_params_validation():
     with pytest.raises(ValueError, match="recon"):
         CacheParams(recon={"no_such_field": 1})
     assert CacheParams(levels=(0.5,)).levels == (0.5, 1.0)
+
+
+def test_bad_frames_are_skipped_named_and_counted(tmp_path):
+    """Preprocessing follows the online run's rule: a frame it cannot use is skipped with a
+    warning naming it (and its file), counted in meta.json, and the scene is still cached."""
+    from PIL import Image
+
+    from insconv.data.scene import SkippedFrameWarning
+
+    _, _, scan = write_tiny_scan(tmp_path, n=12)
+    (scan / "pose" / "2.txt").write_text("-inf -inf -inf -inf\n" * 4)  # as real ScanNet has
+    (scan / "depth" / "4.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    Image.fromarray(np.zeros((60, 80), np.uint16)).save(scan / "depth" / "6.png")  # no valid depth
+    (scan / "pose" / "8.txt").unlink()
+    params = CacheParams(voxel_size=0.05, levels=(0.5,), frame_step=2)
+    with pytest.warns(SkippedFrameWarning) as rec:
+        assert preprocess_scannet_scan(scan, tmp_path / "cache", params) == "done"
+    msgs = " | ".join(str(w.message) for w in rec)
+    for i, fid, why in ((1, 2, "non-finite"), (2, 4, "not a readable image"), (3, 6, "no valid depth"),
+                        (4, 8, "8.txt: missing file")):  # fmt: skip
+        assert f"scene0000_00 frame {i} (file {fid})" in msgs and why in msgs
+    meta = read_meta(tmp_path / "cache" / scan.name)
+    assert [(s["frame"], s["file"]) for s in meta["stats"]["skipped_frames"]] == [(1, 2), (2, 4), (3, 6), (4, 8)]
+    assert meta["stats"]["frames"] == 6  # the sequence's frames, skipped ones included
+    cache = SceneCache(tmp_path / "cache")
+    full, first = cache.complete(scan.name), cache.first_frame(scan.name)
+    assert set(np.unique(first)) <= {0, 5}  # only the integrated frames add voxels
+    np.testing.assert_array_equal(pack_grid(cache.partial(scan.name, 0.5).grid), pack_grid(full.grid[first < 3]))
+
+
+def test_a_reconstruction_off_the_mesh_warns(tmp_path, built):
+    from PIL import Image
+
+    _, scan, out = built
+    assert read_meta(out / scan.name)["stats"]["far_from_mesh"] < 0.03
+    for p in (scan / "depth").glob("*.png"):  # a depth scale 18 % off
+        d = np.array(Image.open(p)).astype(np.float64)
+        Image.fromarray(np.clip(d * 1.18, 0, 65535).astype(np.uint16)).save(p)
+    with pytest.warns(UserWarning, match=r"scene0000_00: [0-9.]+ % of the reconstructed voxels lie more than .* "
+                                         r"check the depth scale"):  # fmt: skip
+        preprocess_scannet_scan(scan, tmp_path / "off", PARAMS)
+    assert read_meta(tmp_path / "off" / scan.name)["stats"]["far_from_mesh"] > FAR_FROM_MESH_WARN

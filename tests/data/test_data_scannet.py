@@ -230,7 +230,7 @@ def test_bad_frames(scan):
     pose.write_text("-inf -inf -inf -inf\n" * 4)
     with pytest.raises(ValueError, match=r"0\.txt: field 'pose' contains non-finite values"):
         ScanNetFrames(scan).pose(0)
-    assert ScanNetFrames(scan, skip_invalid_poses=True).ids == [1, 2]
+    assert ScanNetFrames(scan).ids == [0, 1, 2]  # listed: the readers skip it and count it
     pose.write_text("1 0 0\n")
     with pytest.raises(ValueError, match=r"0\.txt: field 'pose' must have 4x4 values"):
         ScanNetFrames(scan).pose(0)
@@ -249,7 +249,7 @@ def test_frames_are_listed_from_every_frame_folder(scan):
     (scan / "pose" / "0.txt").unlink()
     (scan / "depth" / "0.png").unlink()
     (scan / f"{scan.name}.txt").unlink(missing_ok=True)
-    fr = ScanNetFrames(scan, skip_invalid_poses=True)
+    fr = ScanNetFrames(scan)
     assert fr.ids == [0, 1, 2] and (fr.width, fr.height) == (80, 60)
     with pytest.raises(ValueError, match=r"pose/0\.txt: missing file"):
         fr.pose(0)

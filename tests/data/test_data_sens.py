@@ -64,12 +64,11 @@ def test_dataset_frames_read_the_sens_stream(scan, tmp_path):
         ds.frames(scan.name)
 
 
-def test_invalid_pose_is_skipped_or_named(scan, tmp_path):
-    path = write_sens(scan, tmp_path / "s.sens", bad_pose=3)
-    seq = SensFrames(path, skip_invalid_poses=True)
-    assert seq.ids == [0, 1, 2, 4, 5] and seq.skipped_invalid_poses == [3]
+def test_an_invalid_pose_is_named_when_read(scan, tmp_path):
+    seq = SensFrames(write_sens(scan, tmp_path / "s.sens", bad_pose=3))
+    assert seq.ids == [0, 1, 2, 3, 4, 5]
     with pytest.raises(ValueError, match=r"s\.sens frame 3: field 'pose' contains non-finite"):
-        SensFrames(path).pose(3)
+        seq.pose(3)
 
 
 def test_bad_sens_files_name_the_field(scan, tmp_path):
