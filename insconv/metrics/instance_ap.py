@@ -94,6 +94,11 @@ def average_precision(y_true: np.ndarray, y_score: np.ndarray, hard_false_negati
     return float(np.dot(precision, step))
 
 
+BENCHMARK_MIN_REGION_VERTICES = 100
+"""The ScanNet benchmark's smallest evaluated instance (evaluate_semantic_instance.py
+``min_region_sizes``), in mesh vertices, for ground truth and predictions alike."""
+
+
 class InstanceAPEvaluator:
     """Accumulates scenes, then computes ScanNet AP / AP50 / AP25 overall and per class.
 
@@ -108,7 +113,7 @@ class InstanceAPEvaluator:
     def __init__(
         self,
         thing_classes: Sequence[int] = THING_CLASSES,
-        min_region_size: int = 100,
+        min_region_size: int = BENCHMARK_MIN_REGION_VERTICES,
         overlaps: Sequence[float] = SCANNET_OVERLAPS,
         class_names: Sequence[str] | None = SCANNET20_CLASSES,
     ) -> None:

@@ -151,6 +151,14 @@ def metrics_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
 
 
 METRIC_HEADERS = ["method", "mIoU", "mAcc", "AP", "AP50", "AP25", "AP50 any class", "FPS", "points/frame", "skipped frames"]
+VERTEX_HEADERS = ["method", "mIoU", "mAcc", "oAcc", "AP", "AP50", "AP25"]
+
+
+def vertex_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
+    """``[method, mIoU, mAcc, oAcc, AP, AP50, AP25]`` on the scan meshes' vertices, per method
+    run that has them."""
+    return [[label, *(run.vertex_metrics.get(k) for k in ("miou", "macc", "oacc", "ap", "ap50", "ap25"))]
+            for label, run in runs.items() if run.vertex_metrics]  # fmt: skip
 
 
 def drift_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
@@ -210,12 +218,21 @@ def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str
     if first is not None:
         scenes = [r.name for r in first.results]
         md.append(f"Scenes ({len(scenes)}): {', '.join(scenes)}.\n")
-    md.append("## Final scene\n")
+    md.append("## Final scene, voxels\n")
+    md.append("Scored on the reconstructed voxels (our protocol: only what the trajectory observed; instances "
+              "of at least `online.eval.min_region_size` voxels).\n")
     labelled = any(r.metrics.get("miou") is not None for r in runs.values())
     if not labelled:
         md.append("No ground truth (`online.eval.labels=false`, or no labelled mesh): accuracy is not "
                   "measured; predictions, timings and drift only.\n")
     md.append(md_table(METRIC_HEADERS, metrics_rows(runs)))
+    vertex = vertex_rows(runs)
+    if vertex:
+        md.append("\n## Final scene, mesh vertices (ScanNet benchmark protocol)\n")
+        md.append("The same predictions on every vertex of each scene's `_vh_clean_2.ply` (nearest voxel, as the "
+                  "submission files carry them; vertices the trajectory never observed are scored too), "
+                  "instances of at least 100 vertices: what the ScanNet benchmark would report.\n")
+        md.append(md_table(VERTEX_HEADERS, vertex))
     if labelled:
         md.append("\n## Per-class IoU (%)\n")
         names = list(first.metrics.get("iou", {}))

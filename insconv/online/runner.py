@@ -32,7 +32,7 @@ import torch
 from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
 from insconv.data.reconstruct import check_frame_input
 from insconv.data.scene import FrameSequence, SkippedFrameWarning, frame_label
-from insconv.metrics.instance_ap import InstanceAPEvaluator
+from insconv.metrics.instance_ap import BENCHMARK_MIN_REGION_VERTICES, InstanceAPEvaluator
 from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
 from insconv.online.pipeline import (
     STAGES,
@@ -53,12 +53,15 @@ class SequenceInput:
     labeler: points float32 [N,3] -> (semantic [N], instance [N], distance [N]) (see
     :class:`insconv.data.reconstruct.MeshLabeler`). mesh_vertices: float32 [V,3], needed for
     the ScanNet submission export (labels are transferred from voxels to vertices).
+    mesh_labels: (semantic int64 [V], instance int64 [V]) of those vertices, for the
+    benchmark-protocol metrics on the mesh.
     """
 
     name: str
     frames: FrameSequence
     labeler: Callable | None = None
     mesh_vertices: np.ndarray | None = None
+    mesh_labels: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -104,18 +107,18 @@ def dataset_sequences(
 
     def load(name: str) -> SequenceInput:
         frames = ds.frames(name, frame_step=frame_step, max_frames=max_frames)
-        labeler = vertices = None
+        labeler = vertices = mesh_labels = None
         if labels:
             mesh = ds.mesh(name)
             labeler = mesh.labeler(label_tolerance)
-            vertices = mesh.vertices
+            vertices, mesh_labels = mesh.vertices, (mesh.semantic, mesh.instance)
         else:
             try:
                 vertices = ds.mesh(name, labels=False).vertices
             except ValueError as e:  # exported frames without a mesh: no submission export
                 if require_mesh:
                     raise ValueError(f"{e} (the submission export needs the scene's mesh)") from None
-        return SequenceInput(name, frames, labeler, vertices)
+        return SequenceInput(name, frames, labeler, vertices, mesh_labels)
 
     return [SceneSource(name, lambda name=name: load(name)) for name in names]
 
@@ -131,11 +134,13 @@ def _nan_to_none(x: float) -> float | None:
 
 
 class SceneEvaluator:
-    """Semantic and instance metrics over one or more predicted scenes.
+    """Semantic and instance metrics over one or more predicted scenes, on their voxels
+    (:meth:`add`) or on their scan meshes' vertices (:meth:`add_on_vertices`, the ScanNet
+    benchmark's protocol with ``min_region_size`` :data:`BENCHMARK_MIN_REGION_VERTICES`).
 
     Args:
         num_classes: semantic classes (ScanNet-20).
-        min_region_size: smallest evaluated instance, in voxels (ScanNet uses 100 mesh
+        min_region_size: smallest evaluated instance, in the points scored (ScanNet: 100 mesh
             vertices; voxels at 5 cm are much coarser).
         class_names: names by class id.
     """
@@ -153,14 +158,24 @@ class SceneEvaluator:
 
     def add(self, pred: ScenePrediction) -> None:
         """Add one scene's predictions (``pred.semantic`` / ``pred.instance`` over its voxels)."""
-        self.confmat += confusion_matrix(
-            torch.from_numpy(pred.semantic), torch.from_numpy(pred.gt_semantic), self.num_classes
-        )
-        masks = pred.instance_masks()
-        self.ap.add_scene(pred.gt_semantic, pred.gt_instance, masks, pred.instance_labels, pred.instance_scores)
+        self._add(pred.semantic, pred.gt_semantic, pred.gt_instance, pred.instance_masks(), pred.instance_labels,
+                  pred.instance_scores)  # fmt: skip
+
+    def add_on_vertices(self, pred: ScenePrediction, vertices: np.ndarray, gt_semantic: np.ndarray,
+                        gt_instance: np.ndarray, voxel_size: float) -> None:  # fmt: skip
+        """Add one scene's predictions transferred to its mesh vertices ``[V, 3]`` (nearest voxel
+        centre, as the submission export writes them: every vertex, observed or not, carries a
+        label) against the vertices' ground truth ``gt_semantic`` / ``gt_instance`` ``[V]``."""
+        sem, masks, labels, scores = prediction_on_vertices(pred, vertices, voxel_size)
+        self._add(sem, np.asarray(gt_semantic, np.int64), np.asarray(gt_instance, np.int64), masks, labels, scores)
+
+    def _add(self, semantic: np.ndarray, gt_semantic: np.ndarray, gt_instance: np.ndarray, masks: np.ndarray,
+             labels: np.ndarray, scores: np.ndarray) -> None:  # fmt: skip
+        self.confmat += confusion_matrix(torch.from_numpy(semantic), torch.from_numpy(gt_semantic), self.num_classes)
+        self.ap.add_scene(gt_semantic, gt_instance, masks, labels, scores)
         gt_any, pred_any = (np.where(np.isin(lab, THING_CLASSES), THING_CLASSES[0], lab)
-                            for lab in (pred.gt_semantic, pred.instance_labels))
-        self.ap_any.add_scene(gt_any, pred.gt_instance, masks, pred_any, pred.instance_scores)
+                            for lab in (gt_semantic, labels))
+        self.ap_any.add_scene(gt_any, gt_instance, masks, pred_any, scores)
 
     def compute(self) -> dict[str, Any]:
         """``miou``, ``macc``, ``oacc``, ``ap``, ``ap50``, ``ap25``, their class-agnostic
@@ -397,10 +412,12 @@ def _record(res: SequenceResult, rec: FrameRecord, pipe: OnlinePipeline, st: Run
 
 
 def prediction_on_vertices(pred: ScenePrediction, vertices: np.ndarray, voxel_size: float
-                           ) -> tuple[np.ndarray, np.ndarray]:
-    """Transfer voxel predictions to mesh vertices ``[V, 3]`` (nearest voxel centre).
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Transfer voxel predictions to mesh vertices ``[V, 3]`` (nearest voxel centre), as the
+    submission export writes them.
 
-    Returns ``(semantic int64 [V], instance int64 [V])``.
+    Returns ``(semantic int64 [V], masks bool [K, V], labels int64 [K], scores float64 [K])`` for
+    the ``K`` predicted instances that keep at least one vertex.
     """
     from scipy.spatial import cKDTree
 
@@ -408,7 +425,9 @@ def prediction_on_vertices(pred: ScenePrediction, vertices: np.ndarray, voxel_si
         raise ValueError("prediction has no voxels to transfer to the mesh")
     tree = cKDTree(pred.grid.astype(np.float64) * voxel_size)
     _, idx = tree.query(np.asarray(vertices, dtype=np.float64), k=1)
-    return pred.semantic[idx], pred.instance[idx]
+    masks = pred.instance[idx][None, :] == pred.instance_ids[:, None]
+    keep = masks.any(axis=1)
+    return pred.semantic[idx], masks[keep], pred.instance_labels[keep], pred.instance_scores[keep]
 
 
 def export_submission(res: SequenceResult, vertices: np.ndarray, voxel_size: float, out_dir: Path) -> dict[str, str]:
@@ -418,14 +437,9 @@ def export_submission(res: SequenceResult, vertices: np.ndarray, voxel_size: flo
 
     if res.prediction is None:
         raise ValueError(f"{res.name}: no prediction to export")
-    pred = res.prediction
-    sem, inst = prediction_on_vertices(pred, vertices, voxel_size)
+    sem, masks, labels, scores = prediction_on_vertices(res.prediction, vertices, voxel_size)
     sem_path = write_semantic_submission(Path(out_dir) / "semantic", res.name, sem)
-    masks = inst[None, :] == pred.instance_ids[:, None]
-    keep = masks.any(axis=1)
-    inst_path = write_instance_submission(
-        Path(out_dir) / "instance", res.name, masks[keep], pred.instance_labels[keep], pred.instance_scores[keep]
-    )
+    inst_path = write_instance_submission(Path(out_dir) / "instance", res.name, masks, labels, scores)
     return {"semantic": str(sem_path), "instance": str(inst_path)}
 
 
@@ -453,6 +467,7 @@ class MethodRun:
     timing: dict[str, Any]
     skipped: int
     skipped_scenes: dict[str, str] = field(default_factory=dict)  # scene -> why it was not run
+    vertex_metrics: dict[str, Any] | None = None  # on the scan meshes' vertices (benchmark protocol)
 
     def curve(self) -> list[dict[str, Any]]:
         """Per-frame metrics averaged over sequences at equal processed-frame counts (per-class
@@ -482,6 +497,7 @@ class MethodRun:
             "timing": self.timing,
             "skipped": self.skipped,
             "skipped_scenes": self.skipped_scenes,
+            "vertex_metrics": self.vertex_metrics,
             "curve": self.curve(),
             "drift": self.drift(),
             "sequences": [r.summary() for r in self.results],
@@ -509,6 +525,8 @@ def run_methods(
     st = settings or RunSettings()
     pipes = {label: make() for label, make in pipelines.items()}
     evs = {label: SceneEvaluator(min_region_size=st.min_region_size) for label in pipes}
+    vertex_evs = {label: SceneEvaluator(min_region_size=BENCHMARK_MIN_REGION_VERTICES) for label in pipes}
+    on_mesh: set[str] = set()  # methods with at least one scene scored on its mesh
     results: dict[str, list[SequenceResult]] = {label: [] for label in pipes}
     failed: dict[str, str] = {}
     outer: Any = None
@@ -526,6 +544,10 @@ def run_methods(
         for label, res in run_interleaved(pipes, seq, st, position=1 if outer is not None else 0).items():
             if res.prediction is not None:
                 evs[label].add(res.prediction)
+                if seq.mesh_labels is not None and seq.mesh_vertices is not None:
+                    vertex_evs[label].add_on_vertices(res.prediction, seq.mesh_vertices, *seq.mesh_labels,
+                                                      pipes[label].recon_config.voxel_size)  # fmt: skip
+                    on_mesh.add(label)
             if on_result is not None:
                 on_result(res, pipes[label], seq)
             results[label].append(res)
@@ -535,6 +557,7 @@ def run_methods(
                          + "; ".join(f"{n}: {why}" for n, why in failed.items()))  # fmt: skip
     return {
         label: MethodRun(label, rs, evs[label].compute(), timing_summary([r for res in rs for r in res.records]),
-                         sum(len(r.skipped) for r in rs), dict(failed))
+                         sum(len(r.skipped) for r in rs), dict(failed),
+                         vertex_evs[label].compute() if label in on_mesh else None)
         for label, rs in results.items()
     }

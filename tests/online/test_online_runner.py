@@ -132,6 +132,15 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
     masks, labels, scores = read_instance_submission(sub / "instance" / f"{SCENE}.txt", num_vertices=nv)
     assert masks.shape[1] == nv and len(labels) == len(scores) == masks.shape[0]
     assert np.isfinite(scores).all()
+    # the benchmark-protocol figures are those of the submission files (an independent count here)
+    gt = read_scannet_mesh(root / "scans" / SCENE).semantic
+    ious = [np.sum((sem == c) & (gt == c)) / np.sum(((sem == c) | (gt == c)) & (gt >= 0))
+            for c in range(20) if np.sum(gt == c)]  # fmt: skip
+    vertex = data["methods"]["ins_np+unc"]["vertex_metrics"]
+    assert vertex["miou"] == pytest.approx(100 * np.mean(ious))
+    assert vertex["oacc"] == pytest.approx(100 * np.mean(sem[gt >= 0] == gt[gt >= 0]))
+    assert "mesh vertices (ScanNet benchmark protocol)" in report and "## Final scene, voxels" in report
+    assert all(data["methods"][label]["vertex_metrics"]["miou"] is not None for label in ALL_METHODS)
 
 
 def test_exported_artifact_serves_incremental_and_plain_methods(tmp_path):
