@@ -6,6 +6,7 @@
 # (python -m insconv.tasks.online ... is the same without eval.py.)
 defaults:
   - online: default
+  - model: null       # model=small / m32 / m64: that training config's network with random weights
   - _self_
 
 mode: online          # online | ablation
@@ -15,7 +16,8 @@ threads: null         # torch CPU threads (null: torch default)
 # The network, first one set wins:
 artifact: null        # exported incremental artifact (insconv.incremental.load); all methods
 checkpoint: null      # training checkpoint (converted; no fitted neighbour-propagation weights)
-model: null           # {_target_: insconv.models.InsConvNet, ...}: random weights, mechanics only
+# model (defaults above): a training model config, or +model._target_=insconv.models.InsConvNet
+# +model.m=... : random weights, mechanics only
 data:
   root: ${oc.env:INSCONV_ROOT,.}/data/synthetic  # ScanNet v2 layout (real ScanNet or our synthetic rooms)
   split: val

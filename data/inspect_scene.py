@@ -19,7 +19,8 @@ import numpy as np
 
 
 def contact_sheet(scan_dir: Path, out: Path, n: int = 4, dpi: int = 80) -> Path:
-    """PNG grid: one row per frame, columns RGB, depth, semantic, instance."""
+    """PNG grid: one row per frame, columns RGB, depth, semantic, instance; a frame whose pose
+    the readers would reject (and skip) is marked in red with the reason."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -51,7 +52,17 @@ def contact_sheet(scan_dir: Path, out: Path, n: int = 4, dpi: int = 80) -> Path:
             ax.set_yticks([])
             if r == 0:
                 ax.set_title(title, fontsize=9)
-        axes[r, 0].set_ylabel(f"frame {seq.ids[int(i)]}", fontsize=8)
+        label = f"frame {seq.frame_id(int(i))}"
+        try:
+            seq.pose(int(i))
+        except ValueError as e:  # the pipelines skip this frame: say so on the sheet
+            label += "\nINVALID POSE (skipped)"
+            axes[r, 0].set_title(str(e).rsplit(": ", 1)[-1][:48], fontsize=6, color="red", loc="left")
+            for ax in axes[r]:
+                for side in ax.spines.values():
+                    side.set_edgecolor("red")
+                    side.set_linewidth(2)
+        axes[r, 0].set_ylabel(label, fontsize=8, color="red" if "INVALID" in label else "black")
     fig.suptitle(scan_dir.name, fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=dpi)

@@ -40,12 +40,29 @@ log = logging.getLogger(__name__)
 CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
 
 
+def _network_of_training_config(cfg: DictConfig) -> InsConvNet:
+    """The network of a training model config (conf/model/*.yaml) with random weights; input
+    channels from ``online.features`` where the config leaves them to the data."""
+    from insconv.data.groups import feature_channels
+    from insconv.lit.checkpoint import NET_KEYS
+
+    m = cfg.model
+    missing = [k for k in NET_KEYS if k != "in_channels" and m.get(k) is None]
+    if missing:
+        raise ValueError(f"model: the config ({m.get('_target_')}) lacks the network fields {missing}")
+    kw = {k: int(m[k]) for k in NET_KEYS if k != "in_channels"}
+    in_channels = m.get("in_channels") or feature_channels(tuple(cfg.online.features))
+    return InsConvNet(in_channels=int(in_channels), **kw)
+
+
 def _plain_model(cfg: DictConfig) -> InsConvNet:
     if cfg.get("checkpoint"):
         from insconv.lit import load_model  # Lightning-free checkpoint reader
 
         return load_model(cfg.checkpoint)
     if cfg.get("model"):
+        if cfg.model.get("_target_") != "insconv.models.InsConvNet":  # a training config (model=small)
+            return _network_of_training_config(cfg)
         model = instantiate(cfg.model)
         if not isinstance(model, InsConvNet):
             raise ValueError(f"model: expected an InsConvNet config, got {type(model).__name__}")

@@ -434,3 +434,19 @@ def test_a_sens_only_scan_runs_online_like_its_exported_frames(tmp_path):
     for key in ("miou", "macc", "oacc", "ap50"):
         assert res["sens"]["metrics"][key] == pytest.approx(res["exported"]["metrics"][key], abs=0.5), key
     assert res["sens"]["sequences"][0]["memory"][-1]["voxels"] == res["exported"]["sequences"][0]["memory"][-1]["voxels"]
+
+
+def test_a_training_model_config_gives_random_weights_online(tmp_path):
+    """``eval.py --config-name online model=small`` (as docs/ONLINE.md shows it) composes and runs."""
+    from insconv.tasks.online import _plain_model
+
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=2)
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="online", overrides=[
+            f"data.root={root}", f"out_dir={tmp_path / 'out'}", "model=small", "online.methods=[ins_np+unc]",
+            "online.reconstruction.voxel_size=0.1", "online.outputs.progress=false"])  # fmt: skip
+    net = _plain_model(cfg)
+    assert (net.backbone.m, net.backbone.levels, net.backbone.in_channels) == (16, 5, 3)
+    summary = run(cfg)
+    assert summary["methods"]["ins_np+unc"]["timing"]["frames"] == 2
