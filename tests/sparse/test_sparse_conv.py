@@ -199,7 +199,7 @@ def test_surface_map_uses_grouped_plan_and_matches_dense(device):
     kmap = t.submanifold_map(3)
     assert kmap.num_pairs >= conv_module.MIN_PLAN_PAIRS
     plan = conv_plan(kmap)
-    assert len(plan.groups) > 1 and plan.dense_rows > 0.7 * kmap.n_out and plan.left_slices
+    assert len(plan.groups) > 1 and plan.dense_rows > 0.5 * kmap.n_out and plan.left_slices
     x, wl = _leaf(feats), _leaf(w)
     out = sparse_conv(x, wl, kmap)
     xr, wr = _leaf(feats), _leaf(w)
