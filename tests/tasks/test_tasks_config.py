@@ -100,3 +100,12 @@ def test_device_setting_is_checked_before_any_work():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match=r"device=cuda: CUDA is not available \(torch .*\); use device=cpu"):
             torch_device("cuda")
+
+
+def test_synthetic_long_is_the_main_job_for_six_times_the_steps(tmp_path):
+    main = compose_train(_base(tmp_path))
+    long = compose_train(_base(tmp_path) + ["experiment=synthetic_long"])
+    for key in ("data", "model", "loss"):
+        assert OmegaConf.to_container(long[key], resolve=True) == OmegaConf.to_container(main[key], resolve=True), key
+    assert long.trainer.max_epochs == 6 * main.trainer.max_epochs
+    assert long.trainer.accelerator == main.trainer.accelerator == "cpu"
