@@ -104,7 +104,6 @@ class SensFrames(FrameSequence):
             raise ValueError(f"{self.path}: field 'depth shift' must be > 0, got {self.depth_shift}")
         self.num_frames = take("Q", "frame count")
         self.intrinsic = check_intrinsic(mats["intrinsic_depth"], f"{self.path} (intrinsic_depth)")
-        self.intrinsic_color = check_intrinsic(mats["intrinsic_color"], f"{self.path} (intrinsic_color)")
 
     def __len__(self) -> int:
         return len(self.ids)

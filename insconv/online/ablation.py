@@ -32,7 +32,14 @@ from insconv.json_io import write_json
 from insconv.online.instance_fusion import PAPER_FUSION
 from insconv.online.pipeline import OnlinePipeline
 from insconv.online.report import md_table, plot_curves, plot_timing_bars
-from insconv.online.runner import MethodRun, RunSettings, SceneSource, SequenceInput, parse_method, run_methods
+from insconv.online.runner import (
+    MethodRun,
+    RunSettings,
+    SceneSource,
+    SequenceInput,
+    parse_method,
+    run_methods,
+)
 
 TABLE4 = ("frustum", "ins", "ins_np", "exact")
 EXTRA4 = ("full", "blocks")

@@ -39,9 +39,10 @@ from torch import Tensor
 from insconv.sparse.kernel_map import KernelMap, _pattern_dtype
 
 MIN_GROUP_ROWS = 128
-"""Patterns with fewer output rows go through the per-offset path (measured best of 8 - 512 and
-all-per-offset: the main job's training step 10 % faster than at 32, SSC fwd + bwd on the
-200k-voxel room 4-17 % faster)."""
+"""Patterns with fewer output rows go through the per-offset path (one-off A/B in one process,
+best of 8 - 512 and all-per-offset: the main job's training step 10 % faster than at 32, SSC
+fwd + bwd on the 200k-voxel room 4-17 % faster; the bench figure is docs/BENCHMARKS.md,
+"Training step")."""
 MIN_PLAN_PAIRS = 4096
 """Maps with fewer pairs skip pattern grouping (the plan would cost more than it saves)."""
 MAX_PATTERN_OFFSETS = 62
