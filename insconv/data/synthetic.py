@@ -67,7 +67,8 @@ class SyntheticConfig:
     """What a synthetic data set is built from (seeds, sizes, sampling).
 
     num_train / num_val: rooms per split (scene k uses seed `seed + k`, room type cycling
-    through `room_types`). frames: frames per room; width x height: image size (pixels).
+    through `room_types`). extra_train: training rooms numbered after the validation rooms, so a
+    larger set holds the smaller one's rooms, its validation rooms included, unchanged. frames: frames per room; width x height: image size (pixels).
     noise: render with `SensorNoise()` (depth noise / dropout, small pose noise). voxel_size,
     levels, recon: cache parameters (see `CacheParams`). room_size / max_objects / use_catalog /
     catalog_paths: passed to the room generator (None = its defaults). frame_labels: write
@@ -77,6 +78,7 @@ class SyntheticConfig:
 
     num_train: int = 24
     num_val: int = 6
+    extra_train: int = 0
     frames: int = 200
     width: int = 320
     height: int = 240
@@ -94,7 +96,7 @@ class SyntheticConfig:
     mesh_max_edge: float | None = 0.15
 
     def __post_init__(self) -> None:
-        for f in ("num_train", "num_val", "seed"):
+        for f in ("num_train", "num_val", "extra_train", "seed"):
             if getattr(self, f) < 0:
                 raise ValueError(f"SyntheticConfig: field '{f}' must be >= 0")
         if self.frames < 2:
@@ -118,15 +120,15 @@ class SyntheticConfig:
     def scan_key(self) -> dict[str, Any]:
         """The fields that determine the written scans (not the cache)."""
         d = asdict(self)
-        for k in ("num_train", "num_val", "voxel_size", "levels", "recon"):
+        for k in ("num_train", "num_val", "extra_train", "voxel_size", "levels", "recon"):
             d.pop(k)
         return json.loads(json.dumps(d))
 
     def plan(self) -> list[tuple[str, int, str, str]]:
         """(scene name, seed, room type, split) for every scene."""
         out = []
-        for k in range(self.num_train + self.num_val):
-            split = "train" if k < self.num_train else "val"
+        for k in range(self.num_train + self.num_val + self.extra_train):
+            split = "val" if self.num_train <= k < self.num_train + self.num_val else "train"
             out.append((f"scene{k:04d}_00", self.seed + k, self.room_types[k % len(self.room_types)], split))
         return out
 
@@ -261,11 +263,16 @@ def build_dataset(
         write_split(root, "val", [n for n, _, _, s in plan if s == "val"])
         fn = partial(build_synthetic_scene, root=str(root), cfg=cfg, force=force)
         rep = run_batch(fn, todo, workers, desc="synthetic scenes", progress=progress)
-        info = {"version": DATASET_VERSION, "config": json.loads(json.dumps(asdict(cfg))),
+        info = {"version": DATASET_VERSION, "config": _config_json(cfg),
                 "complete": not rep.failed and names is None, "failed": rep.failed,
                 "seconds_last_build": rep.seconds}  # fmt: skip
         (root / "dataset.json").write_text(json.dumps(info, indent=1))
     return rep
+
+
+def _config_json(cfg: SyntheticConfig) -> dict[str, Any]:
+    """`cfg` as dataset.json stores it (tuples as lists)."""
+    return json.loads(json.dumps(asdict(cfg)))
 
 
 def dataset_complete(root: str | Path, cfg: SyntheticConfig | None = None) -> bool:
@@ -278,7 +285,11 @@ def dataset_complete(root: str | Path, cfg: SyntheticConfig | None = None) -> bo
         return False
     if info.get("version") != DATASET_VERSION or not info.get("complete"):
         return False
-    if info.get("config") != json.loads(json.dumps(asdict(cfg))):
+    stored = info.get("config")
+    if not isinstance(stored, dict):
+        return False
+    # a field added after the set was built takes its default there
+    if {**_config_json(SyntheticConfig()), **stored} != _config_json(cfg):
         return False
     params = cfg.cache_params()
     return all(is_fresh(Path(root) / "cache" / n, params) for n, _, _, _ in cfg.plan())

@@ -156,6 +156,8 @@ def test_config_validation():
         tiny_config(room_types=("castle",))
     with pytest.raises(ValueError, match="frames"):
         tiny_config(frames=1)
+    with pytest.raises(ValueError, match="'extra_train' must be >= 0"):
+        tiny_config(extra_train=-1)
     with pytest.raises(ValueError, match="levels"):
         tiny_config(levels=(2.0,))
 
@@ -169,6 +171,31 @@ def test_ensure_default_dataset_builds_once(tmp_path):
     assert ensure_default_dataset(tmp_path, cfg, workers=1, progress=False) == root
     assert meta.stat().st_mtime_ns == t
     assert not dataset_complete(root, tiny_config(num_train=1, num_val=1, frames=20))
+
+
+def test_extra_training_rooms_extend_a_set_in_place(tmp_path):
+    small = tiny_config(num_train=1, num_val=1)
+    build_dataset(tmp_path, small, workers=1, progress=False)
+    val_mesh = scan_files(tmp_path / "scans" / "scene0001_00")["mesh"].read_bytes()
+    more = tiny_config(num_train=1, num_val=1, extra_train=1)
+    assert [(n, s) for n, _, _, s in more.plan()] == [
+        ("scene0000_00", "train"), ("scene0001_00", "val"), ("scene0002_00", "train")]
+    rep = build_dataset(tmp_path, more, workers=1, progress=False)
+    assert rep.done == ["scene0002_00"] and len(rep.skipped) == 2  # the smaller set's rooms kept
+    assert scan_files(tmp_path / "scans" / "scene0001_00")["mesh"].read_bytes() == val_mesh
+    splits = {s: (tmp_path / f"scannetv2_{s}.txt").read_text().split() for s in ("train", "val")}
+    assert splits == {"train": ["scene0000_00", "scene0002_00"], "val": ["scene0001_00"]}
+    assert dataset_complete(tmp_path, more) and not dataset_complete(tmp_path, small)
+
+
+def test_set_built_before_a_new_config_field_stays_complete(tmp_path):
+    cfg = tiny_config(num_train=1, num_val=0)
+    build_dataset(tmp_path, cfg, workers=1, progress=False)
+    info = json.loads((tmp_path / "dataset.json").read_text())
+    del info["config"]["extra_train"]  # as written before the field existed
+    (tmp_path / "dataset.json").write_text(json.dumps(info))
+    assert dataset_complete(tmp_path, cfg)
+    assert not dataset_complete(tmp_path, tiny_config(num_train=1, num_val=0, extra_train=1))
 
 
 @pytest.mark.slow

@@ -109,3 +109,18 @@ def test_synthetic_long_is_the_main_job_for_six_times_the_steps(tmp_path):
         assert OmegaConf.to_container(long[key], resolve=True) == OmegaConf.to_container(main[key], resolve=True), key
     assert long.trainer.max_epochs == 6 * main.trainer.max_epochs
     assert long.trainer.accelerator == main.trainer.accelerator == "cpu"
+
+
+def test_synthetic_more_is_synthetic_long_over_five_times_the_rooms(tmp_path):
+    from insconv.data.synthetic import DEFAULT_CONFIG, SyntheticConfig
+
+    long = compose_train(_base(tmp_path) + ["experiment=synthetic_long"])
+    more = compose_train(_base(tmp_path) + ["experiment=synthetic_more"])
+    rooms = SyntheticConfig(**more.data.synthetic)
+    train_rooms = rooms.num_train + rooms.extra_train
+    assert train_rooms == 5 * DEFAULT_CONFIG.num_train and rooms.num_val == DEFAULT_CONFIG.num_val
+    steps = more.trainer.max_epochs * train_rooms // more.data.batch_size
+    assert steps == long.trainer.max_epochs * DEFAULT_CONFIG.num_train // long.data.batch_size
+    assert more.data.root != long.data.root  # the default set stays as it is
+    for key in ("model", "loss"):
+        assert OmegaConf.to_container(more[key], resolve=True) == OmegaConf.to_container(long[key], resolve=True), key
