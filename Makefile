@@ -1,7 +1,7 @@
 # Entry points used by the README and CI. `make setup` is idempotent and runs first.
 PY := .venv/bin/python
 
-.PHONY: setup train test test-all lint bench
+.PHONY: setup train test test-all lint bench gpu-prepare gpu-check
 
 setup:
 	@bash .ci/setup.sh
@@ -20,3 +20,12 @@ lint: setup
 
 bench: setup
 	$(PY) bench/sparse_conv.py
+
+# The GPU check (docs/BENCHMARKS.md, "GPU"): `gpu-prepare` here (pytest's wheels for a GPU
+# machine without it, into .gpu/ which travels with the tree), `gpu-check` on the GPU machine.
+gpu-prepare: setup
+	$(PY) -m pip download --quiet --no-deps --only-binary=:all: -c constraints.txt -d .gpu/wheels \
+		pytest pluggy iniconfig pygments packaging
+
+gpu-check:
+	bash .ci/gpu_check.sh

@@ -6,12 +6,16 @@ case once per round, median over rounds after warm-up): kernel-map build, subman
 conv forward and forward+backward at C = 32 and 64 (fp32; bf16 forward), the stride-2 conv
 and its transpose; beside them spconv (CPU build, 1 thread: its 2-thread CPU path is wrong)
 and the dense fp32 / bf16 GEMM throughput measured in the same rounds. Prints markdown
-tables and the targets of issue 2.
+tables and the targets of issue 2. ``--device cuda`` runs the same cases on the GPU (one stream,
+synchronised around each timing; no thread counts, no spconv; the determinism check is then
+run-to-run) with the dense fp32 rate measured with TF32 off; ``--json`` writes the headline
+figures (``bench/gpu_check.py`` reads them).
 
     .venv/bin/python bench/sparse_conv.py            # full run (a few minutes)
     .venv/bin/python bench/sparse_conv.py --quick    # smoke run (3 rounds, C = 32)
     .venv/bin/python bench/sparse_conv.py --threads 1 --clock cpu   # 1 thread, CPU time:
         # robust against other processes sharing the cores (wall-clock 2-thread timings are not)
+    python bench/sparse_conv.py --device cuda --no-spconv --json engine.json   # on a GPU
 """
 
 from __future__ import annotations
@@ -19,12 +23,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import math
 import os
 import platform
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
@@ -84,9 +90,9 @@ def room_points(step: float = SAMPLE_STEP, angle_deg: float = 15.0) -> torch.Ten
     return ((pts - centre) @ rot.T + centre).to(torch.float32)
 
 
-def room_tensor(channels: int = 1, seed: int = 0) -> tuple[SparseTensor, int]:
+def room_tensor(channels: int = 1, seed: int = 0, voxel: float = VOXEL) -> tuple[SparseTensor, int]:
     pts = room_points()
-    t, _ = voxelize(pts, torch.zeros(pts.shape[0], 1), VOXEL)
+    t, _ = voxelize(pts, torch.zeros(pts.shape[0], 1), voxel)
     g = torch.Generator().manual_seed(seed)
     return t.replace(torch.randn(len(t), channels, generator=g)), pts.shape[0]
 
@@ -94,10 +100,11 @@ def room_tensor(channels: int = 1, seed: int = 0) -> tuple[SparseTensor, int]:
 class Rounds:
     """Interleaved timing: every case runs once per round; medians over the kept rounds."""
 
-    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(self, clock: Callable[[], float] = time.perf_counter, sync: Callable[[], None] = lambda: None) -> None:
         self.cases: list[tuple[str, Callable[[], object], int]] = []
         self.times: dict[str, list[float]] = {}
         self.clock = clock
+        self.sync = sync  # waits for the device's queued work (CUDA)
 
     def add(self, name: str, fn: Callable[[], object], threads: int) -> None:
         self.cases.append((name, fn, threads))
@@ -107,8 +114,10 @@ class Rounds:
         for r in range(warmup + rounds):
             for name, fn, threads in self.cases:
                 torch.set_num_threads(threads)
+                self.sync()
                 t0 = self.clock()
                 fn()
+                self.sync()
                 dt = self.clock() - t0
                 if r >= warmup:
                     self.times[name].append(dt)
@@ -136,19 +145,34 @@ def main() -> None:
     ap.add_argument("--no-spconv", action="store_true", help="skip the spconv columns")
     ap.add_argument("--quick", action="store_true", help="smoke run: 3 rounds, 1 warm-up, C = 32")
     ap.add_argument("--profile", action="store_true", help="also print a per-op profile at C = 64")
+    ap.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    ap.add_argument("--voxel", type=float, default=VOXEL, help=f"voxel size of the room, m ({VOXEL}; the figures "
+                                                               "in docs/BENCHMARKS.md are at this size)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the headline figures here")
+    ap.add_argument("--bf16", choices=["auto", "on", "off"], default="auto",
+                    help="time the bf16 cases: auto (default) = on CUDA and on CPUs with native bf16 "
+                         "(avx512_bf16 / amx_bf16); elsewhere bf16 runs emulated, 100x+ slower")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="wall time (default) or process CPU time; CPU time is meaningful at 1 "
                          "thread only and resists other processes on the machine (use with --threads 1)")
     args = ap.parse_args()
     if args.quick:
         args.rounds, args.warmup, args.channels = 3, 1, [32]
+    dev = torch.device(args.device)
+    cuda = dev.type == "cuda"
+    if cuda:  # no thread counts on the GPU; its dense rate without TF32, as the convs run fp32
+        args.threads, args.no_spconv = 1, True
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+    bf16_native = cuda or bool(cpu_bf16_flags())
+    use_bf16 = args.bf16 == "on" or (args.bf16 == "auto" and bf16_native)
     nt = args.threads
     tcounts = [nt] if nt == 1 else [nt, 1]  # ours at `nt` threads, and at 1 beside spconv
     torch.set_num_threads(nt)
     load0 = os.getloadavg()
 
-    st, n_points = room_tensor()
-    coords = st.coords
+    st, n_points = room_tensor(voxel=args.voxel)
+    coords = st.coords.to(dev)
     index = CoordIndex(coords, pad=2)
     kmap = submanifold_map(index, coords, 3)
     parents, dmap = downsample(coords)
@@ -157,20 +181,27 @@ def main() -> None:
     for m in (kmap, kmap.transpose(), dmap, dmap_t):
         conv_plan(m)
     chans = sorted(set(args.channels))
-    sp, sp_err = (None, "skipped (--no-spconv)") if args.no_spconv else _spconv()
+    sp, sp_err = (None, "skipped (--no-spconv" + (", cuda)" if cuda else ")")) if args.no_spconv else _spconv()
     sp_notes: set[str] = set()
     if args.clock == "cpu" and nt != 1:
         ap.error("--clock cpu needs --threads 1 (CPU time sums all threads, spin waits included)")
-    rounds = Rounds(time.process_time if args.clock == "cpu" else time.perf_counter)
+    if args.clock == "cpu" and cuda:
+        ap.error("--clock cpu measures the host, not the GPU: use the wall clock with --device cuda")
+    rounds = Rounds(time.process_time if args.clock == "cpu" else time.perf_counter,
+                    torch.cuda.synchronize if cuda else lambda: None)
     gen = torch.Generator().manual_seed(1)
 
+    def randn(*shape: int) -> torch.Tensor:  # reproducible on every device
+        return torch.randn(*shape, generator=gen).to(dev)
+
     # dense GEMM throughput: the denominators of "share of peak"
-    ga, gb = torch.randn(4096, 2048, generator=gen), torch.randn(2048, 2048, generator=gen)
+    ga, gb = randn(4096, 2048), randn(2048, 2048)
     gab, gbb = ga.bfloat16(), gb.bfloat16()
     gemm_flop = 2 * 4096 * 2048 * 2048
     for t in tcounts:
         rounds.add(f"gemm fp32 @{t}", lambda: torch.mm(ga, gb), t)
-        rounds.add(f"gemm bf16 @{t}", lambda: torch.mm(gab, gbb), t)
+        if use_bf16:
+            rounds.add(f"gemm bf16 @{t}", lambda: torch.mm(gab, gbb), t)
 
     # kernel-map build, fresh each time: coordinate index + pairs + execution plan
     def build_ours():
@@ -205,10 +236,9 @@ def main() -> None:
 
     data: dict[int, dict] = {}
     for c in chans:
-        x = torch.randn(n, c, generator=gen)
-        w = torch.randn(27, c, c, generator=gen) / math.sqrt(27 * c)
-        d = data[c] = {"x": x, "w": w, "xb": x.bfloat16(), "wb": w.bfloat16(),
-                       "gy": torch.randn(n, c, generator=gen)}
+        x = randn(n, c)
+        w = randn(27, c, c) / math.sqrt(27 * c)
+        d = data[c] = {"x": x, "w": w, "xb": x.bfloat16(), "wb": w.bfloat16(), "gy": randn(n, c)}
         xr, wr = x.clone().requires_grad_(), w.clone().requires_grad_()
 
         def fwd(d=d):
@@ -225,7 +255,8 @@ def main() -> None:
 
         for t in tcounts:
             rounds.add(f"fwd C={c} @{t}", fwd, t)
-            rounds.add(f"fwd bf16 C={c} @{t}", fwd_bf16, t)
+            if use_bf16:
+                rounds.add(f"fwd bf16 C={c} @{t}", fwd_bf16, t)
             rounds.add(f"fwdbwd C={c} @{t}", fwdbwd, t)
         if sp is not None:
             conv = sp.SubMConv3d(c, c, 3, bias=False, indice_key="subm")
@@ -257,9 +288,9 @@ def main() -> None:
 
     # stride-2 conv and its transpose at C = 64
     c = 64
-    xf = torch.randn(n, c, generator=gen)
-    xc = torch.randn(len(parents), c, generator=gen)
-    wd = torch.randn(8, c, c, generator=gen) / math.sqrt(8 * c)
+    xf = randn(n, c)
+    xc = randn(len(parents), c)
+    wd = randn(8, c, c) / math.sqrt(8 * c)
 
     def down():
         with torch.no_grad():
@@ -309,27 +340,27 @@ def main() -> None:
             du = float((sparse_conv(xc, wd, dmap_t) - uconv(ds.replace_feature(xcs)).features).abs().max())
         checks.append(f"stride-2: max diff {dd:.1e}; transposed: max diff {du:.1e}")
 
-    # bitwise determinism across thread counts
+    # bitwise determinism across thread counts (CPU) / from run to run (CUDA)
     c = chans[-1]
     det = []
-    for t in (1, 2):
+    for t in (1, 1) if cuda else (1, 2):
         torch.set_num_threads(t)
         xr = data[c]["x"].clone().requires_grad_()
         wr = data[c]["w"].clone().requires_grad_()
         y = sparse_conv(xr, wr, kmap)
         y.backward(data[c]["gy"])
         with torch.no_grad():
-            yb = sparse_conv(data[c]["xb"], data[c]["wb"], kmap)
+            yb = sparse_conv(data[c]["xb"], data[c]["wb"], kmap) if use_bf16 else None
             yd, yu = sparse_conv(xf, wd, dmap), sparse_conv(xc, wd, dmap_t)
         det.append((y.detach(), xr.grad, wr.grad, yb, yd, yu))
-    same = all(torch.equal(a, b) for a, b in zip(*det))
+    same = all(a is None or torch.equal(a, b) for a, b in zip(*det))
     torch.set_num_threads(nt)
 
     rounds.run(args.rounds, args.warmup)
     load1 = os.getloadavg()
     med = rounds.median_ms
     peak = {t: gemm_flop / (med(f"gemm fp32 @{t}") * 1e-3) for t in tcounts}
-    peak16 = {t: gemm_flop / (med(f"gemm bf16 @{t}") * 1e-3) for t in tcounts}
+    peak16 = {t: gemm_flop / (med(f"gemm bf16 @{t}") * 1e-3) if use_bf16 else math.nan for t in tcounts}
 
     def spv(name: str) -> float | None:
         return med(name) if sp is not None and name in rounds.times else None
@@ -342,16 +373,21 @@ def main() -> None:
 
     print("# Sparse convolution benchmark: reference room")
     print()
-    print(f"- machine: {_cpu_name()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}"
+    machine = f"{torch.cuda.get_device_name(dev)} (CUDA {torch.version.cuda}), host " if cuda else ""
+    print(f"- machine: {machine}{_cpu_name()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}"
           f"{', spconv ' + _version('spconv') if sp is not None else ''}")
-    print(f"- room: {n_points} surface samples -> {n} voxels at {VOXEL * 100:.0f} cm; SSC 3^3 pairs "
+    print(f"- room: {n_points} surface samples -> {n} voxels at {args.voxel * 100:.0f} cm; SSC 3^3 pairs "
           f"{pairs} ({pairs / n:.2f} per voxel incl. itself); stride-2: {len(parents)} parents")
     print(f"- {args.clock} clock; {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, medians; load "
           f"average {load0[0]:.2f} at start, {load1[0]:.2f} at end")
     print("- dense GEMM (4096x2048 @ 2048x2048) in the same rounds: "
-          + ", ".join(f"{t} thr fp32 {peak[t] / 1e9:.0f} / bf16 {peak16[t] / 1e9:.0f} GFLOP/s" for t in tcounts))
-    print(f"- bitwise equal at 1 and 2 threads (SSC out, dfeats, dW; bf16 out; stride-2; transposed): "
-          f"{'yes' if same else 'NO'}")
+          + ", ".join(f"{t} thr fp32 {peak[t] / 1e9:.0f} / bf16 "
+                     f"{'n/a' if math.isnan(peak16[t]) else f'{peak16[t] / 1e9:.0f}'} GFLOP/s" for t in tcounts))
+    flags = "CUDA" if cuda else (", ".join(cpu_bf16_flags()) or "none of avx512_bf16 / amx_bf16")
+    print(f"- native bf16: {'yes' if bf16_native else 'no'} ({flags}); bf16 cases "
+          f"{'timed' if use_bf16 else 'skipped (--bf16 on times them emulated)'}")
+    print(f"- bitwise equal {'from run to run' if cuda else 'at 1 and 2 threads'} (SSC out, dfeats, dW; bf16 out; "
+          f"stride-2; transposed): {'yes' if same else 'NO'}")
     if sp is None:
         print(f"- spconv: not available ({sp_err})")
     for line in checks + sorted(sp_notes):
@@ -378,7 +414,9 @@ def main() -> None:
     for c in chans:
         flop = 2.0 * pairs * c * c
         f32, spf = row(f"SSC 3^3 fwd fp32 C={c}", f"fwd C={c}", f"spconv fwd C={c}", flop)
-        fb, _ = row(f"SSC 3^3 fwd bf16 C={c} (spconv: fp32)", f"fwd bf16 C={c}", f"spconv fwd C={c}", flop, True)
+        fb = math.nan
+        if use_bf16:
+            fb, _ = row(f"SSC 3^3 fwd bf16 C={c} (spconv: fp32)", f"fwd bf16 C={c}", f"spconv fwd C={c}", flop, True)
         fwb, _ = row(f"SSC 3^3 fwd+bwd fp32 C={c}", f"fwdbwd C={c}", f"spconv fwdbwd C={c}", 3 * flop)
         targets[c] = (f32, fb, fwb, spf)
     flop_d = 2.0 * p_down * 64 * 64
@@ -392,14 +430,29 @@ def main() -> None:
         print(f"Targets (C = 64, forward, insconv at {nt} threads):")
         if spf is not None:
             print(f"- fp32 >= 3x spconv 1 thread: {spf / f32:.2f}x -> {'met' if spf >= 3 * f32 else 'MISSED'}")
-            print(f"- bf16 >= 6x spconv 1 thread: {spf / fb:.2f}x -> {'met' if spf >= 6 * fb else 'MISSED'}")
+            if use_bf16:
+                print(f"- bf16 >= 6x spconv 1 thread: {spf / fb:.2f}x -> {'met' if spf >= 6 * fb else 'MISSED'}")
             print(f"- map build <= spconv: {ms_map:.1f} vs {sp_map:.1f} ms -> {'met' if ms_map <= sp_map else 'MISSED'}")
-        print(f"- fp32 >= 40% of fp32 GEMM peak: {100 * frac:.0f}% -> {'met' if frac >= 0.4 else 'MISSED'}")
+        goal = 0.3 if cuda else 0.4  # issue 22 (GPU, TF32 off) / issue 2 (CPU)
+        print(f"- fp32 >= {100 * goal:.0f}% of fp32 GEMM peak: {100 * frac:.0f}% -> {'met' if frac >= goal else 'MISSED'}")
         print(f"- fwd+bwd <= 3x fwd: {fwb / f32:.2f}x -> {'met' if fwb <= 3 * f32 else 'MISSED'}")
+
+    if args.json is not None:
+        fig = {"device": str(dev), "machine": machine + _cpu_name(), "voxel": args.voxel, "voxels": n, "ssc_pairs": pairs, "threads": nt, "bitwise_equal": same,
+               "bf16_native": bf16_native, "gemm_fp32_gflops": peak[nt] / 1e9, "map_ms": ms_map}  # fmt: skip
+        if use_bf16:
+            fig["gemm_bf16_gflops"] = peak16[nt] / 1e9
+        for c, (f32, fb, fwb, _) in targets.items():
+            rate = 2.0 * pairs * c * c / (f32 * 1e-3)
+            fig.update({f"ssc_fwd_c{c}_ms": f32, f"ssc_fwd_c{c}_gflops": rate / 1e9,
+                        f"ssc_fwd_c{c}_share_of_gemm": rate / peak[nt], f"ssc_fwdbwd_c{c}_ms": fwb})  # fmt: skip
+            if use_bf16:
+                fig[f"ssc_fwd_bf16_c{c}_ms"] = fb
+        args.json.write_text(json.dumps(fig, indent=1))
 
     if args.profile and 64 in data:
         for t in tcounts:
-            _profile(data[64], kmap, t)
+            _profile(data[64], kmap, t, use_bf16)
 
 
 def _cpu_name() -> str:
@@ -411,6 +464,19 @@ def _cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def cpu_bf16_flags() -> list[str]:
+    """The CPU's native bf16 instruction sets (``avx512_bf16``, ``amx_bf16``) from /proc/cpuinfo;
+    [] where it has none (bf16 GEMMs then run emulated) or the file is missing."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return [fl for fl in ("avx512_bf16", "amx_bf16") if fl in line.split()]
+    except OSError:
+        pass
+    return []
 
 
 def _version(pkg: str) -> str:
@@ -436,7 +502,7 @@ def _match_rows(sp_indices: torch.Tensor, parents: torch.Tensor, lo: torch.Tenso
     return rows
 
 
-def _profile(d: dict, kmap, nt: int) -> None:
+def _profile(d: dict, kmap, nt: int, bf16: bool) -> None:
     """Self CPU time per op category (torch.profiler) for the C = 64 convs."""
     from torch.profiler import ProfilerActivity, profile
 
@@ -460,7 +526,8 @@ def _profile(d: dict, kmap, nt: int) -> None:
         xr.grad = wr.grad = None
         sparse_conv(xr, wr, kmap).backward(d["gy"])
 
-    for label, fn in (("fwd fp32", fwd), ("fwd bf16", fwd_bf16), ("fwd+bwd fp32", fwdbwd)):
+    cases = [("fwd fp32", fwd), ("fwd bf16", fwd_bf16), ("fwd+bwd fp32", fwdbwd)]
+    for label, fn in cases if bf16 else cases[::2]:
         fn()
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             fn()

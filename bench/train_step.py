@@ -164,7 +164,9 @@ def spconv_unet(spconv, in_channels: int, m: int, levels: int, reps: int):
 # --------------------------------------------------------------------------------------------
 
 
-def run_case(model: str, voxel: float, engine: str, threads: int, rounds: int, warmup: int, device: str) -> dict:
+def run_case(model: str, voxel: float, engine: str, threads: int, rounds: int, warmup: int, device: str,
+             precision: str = "fp32") -> dict:
+    """One case; ``precision`` bf16 runs forward and losses under ``torch.autocast`` (bf16)."""
     torch.set_num_threads(threads)
     dev = torch.device(device)
     batch = reference_batch(voxel).to(dev)
@@ -174,7 +176,8 @@ def run_case(model: str, voxel: float, engine: str, threads: int, rounds: int, w
     targets = LossTargets(batch.batch, batch.semantic, batch.instance, batch.corr)
     spec = MODELS[model]
     res = {"model": model, "voxel": voxel, "engine": engine, "threads": threads, "device": device,
-           "voxels": n, "complete_voxels": complete}  # fmt: skip
+           "precision": precision, "voxels": n, "complete_voxels": complete}  # fmt: skip
+    autocast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16")
     if engine == "insconv":
         net = InsConvNet(3, **spec).to(dev)
         x = batch.sparse()
@@ -206,7 +209,8 @@ def run_case(model: str, voxel: float, engine: str, threads: int, rounds: int, w
     res["params"] = params
 
     def step():
-        loss, _ = crit(outputs(forward()), targets)
+        with autocast:
+            loss, _ = crit(outputs(forward()), targets)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -226,7 +230,7 @@ def run_case(model: str, voxel: float, engine: str, threads: int, rounds: int, w
                 sync()
                 t0 = time.perf_counter()
                 if kind == "forward":
-                    with torch.no_grad():
+                    with torch.no_grad(), autocast:
                         kinds[kind]()
                 else:
                     kinds[kind]()
@@ -363,26 +367,30 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--no-spconv", action="store_true")
+    ap.add_argument("--precisions", nargs="+", default=["fp32"], choices=["fp32", "bf16"],
+                    help="fp32 (default) and / or bf16 autocast of the reference-room cases")
     ap.add_argument("--quick", action="store_true", help="5 cm only, 1 timed round")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--main-job", action="store_true", help="also time the main job's batches (built data/synthetic)")
     ap.add_argument("--override", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                     help="Hydra overrides of the main job's config (e.g. data.max_voxels=10000)")
-    ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # model:voxel:engine (child process)
+    ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # model:voxel:engine:precision (child)
     args = ap.parse_args()
     if args.case == "main":
         print(json.dumps(run_main_job(args.override, args.threads, args.rounds, args.warmup, args.device)))
         return
     if args.case:
-        model, voxel, engine = args.case.split(":")
+        model, voxel, engine, precision = args.case.split(":")
         threads = 1 if engine == "spconv" else args.threads
-        print(json.dumps(run_case(model, float(voxel), engine, threads, args.rounds, args.warmup, args.device)))
+        print(json.dumps(run_case(model, float(voxel), engine, threads, args.rounds, args.warmup, args.device,
+                                  precision)))  # fmt: skip
         return
     if args.quick:
         args.voxels, args.rounds = [0.05], 1
     engines = ["insconv"] + (["spconv"] if not args.no_spconv and _spconv_available() else [])
-    cases = [(f"{model}:{voxel}:{engine}", dict(model=model, voxel=voxel, engine=engine))
-             for voxel in args.voxels for model in args.models for engine in engines]  # fmt: skip
+    cases = [(f"{model}:{voxel}:{engine}:{prec}", dict(model=model, voxel=voxel, engine=engine, precision=prec))
+             for voxel in args.voxels for model in args.models for engine in engines
+             for prec in args.precisions if engine == "insconv" or prec == "fp32"]  # fmt: skip
     if args.main_job:
         cases.append(("main", dict(model="small (main job)", voxel=0.05, engine="insconv")))
     results = []
@@ -403,8 +411,9 @@ def main() -> None:
     print("Group = complete reference room + partial scenes at 1/3 and 2/3 (sweep prefixes); step = forward,"
           " 4 losses, backward, AdamW. Median of", args.rounds, "round(s) after", args.warmup, "warm-up.\n")
     mem_col = "CUDA peak MiB" if args.device.startswith("cuda") else "peak RSS MiB (step rise)"
-    print(f"| model | voxel | engine | params | voxels / step (complete) | step s | voxels/s | forward s | {mem_col} |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"| model | voxel | engine | precision | params | voxels / step (complete) | step s | voxels/s | forward s "
+          f"| {mem_col} |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         step = f"{r['step_s']:.2f}" if "step_s" in r else f"n/a ({r.get('step_error', '?')})"
         vps = f"{r['voxels'] / r['step_s']:,.0f}" if "step_s" in r else "-"
@@ -416,7 +425,8 @@ def main() -> None:
         else:
             mem = "-"
         vox = f"{r['voxels']:,} ({r['complete_voxels']:,})" if "voxels" in r else "-"
-        print(f"| {r['model']} | {r['voxel'] * 100:.0f} cm | {r['engine']} | {r.get('params', 0):,} | {vox} | "
+        print(f"| {r['model']} | {r['voxel'] * 100:.0f} cm | {r['engine']} | {r.get('precision', 'fp32')} | "
+              f"{r.get('params', 0):,} | {vox} | "
               f"{step} | {vps} | {fwd} | {mem} |")  # fmt: skip
     main_rows = [r for r in results if "loader_s_per_group" in r]
     for r in main_rows:

@@ -18,9 +18,4 @@ def _seed_and_threads():
     torch.set_num_threads(threads)
 
 
-def available_devices() -> list[str]:
-    """Devices the device-agnostic tests run on."""
-    return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-
-
 from trainkit import tiny_cache_dir  # noqa: E402, F401  (the tiny cache fixture, for tests/ itself)

@@ -21,8 +21,6 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
-import open3d.core as o3c
 
 from insconv.data.labels import IGNORE_INDEX
 from insconv.data.scene import (
@@ -34,7 +32,15 @@ from insconv.data.scene import (
     frame_label,
 )
 
-_CPU = o3c.Device("CPU:0")
+
+def _open3d():
+    """``(open3d, open3d.core)``: only the TSDF and the mesh queries need them, so a machine
+    without open3d (the GPU check's) imports the reconstruction's types and checks."""
+    import open3d as o3d  # heavy optional import, on first use
+
+    return o3d, o3d.core
+
+
 _OFF = 1 << 20  # grid coordinates must lie in [-2^20, 2^20) for key packing
 
 
@@ -111,6 +117,7 @@ class MeshLabeler:
         self.semantic, self.instance = semantic, instance
         self.tolerance = float(tolerance)
         self.per_vertex = per_vertex
+        o3d, o3c = _open3d()
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3c.Tensor(vertices), o3c.Tensor(faces.astype(np.uint32)))
 
@@ -119,6 +126,7 @@ class MeshLabeler:
         q = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         if len(q) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+        _, o3c = _open3d()
         ans = self._scene.compute_closest_points(o3c.Tensor(q))
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         dist = np.linalg.norm(ans["points"].numpy() - q, axis=1).astype(np.float32)
@@ -245,6 +253,7 @@ class TSDFReconstructor:
     def __init__(self, config: ReconstructionConfig | None = None, labeler: Labeler | None = None) -> None:
         self.config = c = config or ReconstructionConfig()
         self.labeler = labeler
+        o3d, o3c = _open3d()
         self._vbg = o3d.t.geometry.VoxelBlockGrid(
             list(self._ATTRS),
             [o3c.float32, o3c.float32, o3c.float32, o3c.float32, o3c.uint8, o3c.int32],
@@ -252,7 +261,7 @@ class TSDFReconstructor:
             c.voxel_size,
             c.block_resolution,
             c.initial_blocks,
-            _CPU,
+            o3c.Device("CPU:0"),
         )
         r = c.block_resolution
         self._r3 = r**3
@@ -311,6 +320,7 @@ class TSDFReconstructor:
             )
         d = np.where(np.isfinite(depth) & (depth >= c.depth_min), depth, 0).astype(np.float32)
         col = np.ascontiguousarray(color, dtype=np.float32) * np.float32(1.0 / 255.0)
+        o3d, o3c = _open3d()
         d_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d)))
         c_img = o3d.t.geometry.Image(o3c.Tensor(col))
         k = k.copy()
@@ -461,6 +471,7 @@ class TSDFReconstructor:
         """Buffer indices int64 [B,6] of the face neighbours (-x,+x,-y,+y,-z,+z) of blocks
         `keys` int32 [B,3]; -1 where not allocated."""
         hm = self._vbg.hashmap()
+        _, o3c = _open3d()
         out = np.empty((len(keys), 6), np.int64)
         for j, (a, s) in enumerate((a, s) for a in range(3) for s in (-1, 1)):
             off = np.zeros(3, np.int32)
@@ -643,6 +654,7 @@ def visible_surface_voxels(
     measured by any reconstruction). vertices float [V,3] m, faces int [F,3], intrinsic [3,3],
     poses [T,4,4] camera-to-world (OpenCV axes).
     """
+    o3d, o3c = _open3d()
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
         o3c.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
