@@ -22,10 +22,12 @@ bench: setup
 	$(PY) bench/sparse_conv.py
 
 # The GPU check (docs/BENCHMARKS.md, "GPU"): `gpu-prepare` here (pytest's wheels for a GPU
-# machine without it, into .gpu/ which travels with the tree), `gpu-check` on the GPU machine.
+# machine without it, and a 2 cm online run's change sets: the TSDF needs open3d, which the GPU
+# machine lacks; into .gpu/, which travels with the tree), `gpu-check` on the GPU machine.
 gpu-prepare: setup
 	$(PY) -m pip download --quiet --no-deps --only-binary=:all: -c constraints.txt -d .gpu/wheels \
 		pytest pluggy iniconfig pygments packaging
+	$(PY) bench/online_replay.py record --out .gpu/online_2cm.npz --voxel 0.02 --frames 300
 
 gpu-check:
 	bash .ci/gpu_check.sh

@@ -15,7 +15,9 @@ dense reference and the CPU; tests/test_device_paths.py: a small fit, run-to-run
 incremental ``exact`` = full forward); ``engine`` -- bench/sparse_conv.py on the 2 cm
 reference room (kernel map, SSC C = 32 / 64 fp32 and bf16, fwd + bwd, the device's dense fp32
 GEMM rate with TF32 off); ``train`` -- bench/train_step.py, m32 at 5 cm, fp32 and bf16
-autocast (steps/s, peak memory).
+autocast (steps/s, peak memory); ``online`` -- bench/online_replay.py: the stages after the
+TSDF of a 2 cm online run (change sets recorded on the CPU box by ``make gpu-prepare``, as the
+GPU machine has no open3d), ``ins_np+unc`` against the full forward + clustering.
 
     python bench/gpu_check.py --out gpu_check                      # on a CUDA machine
     .venv/bin/python bench/gpu_check.py --device cpu --quick --out /tmp/gpu_check   # smoke run
@@ -36,8 +38,10 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+RECORDING = REPO / ".gpu" / "online_2cm.npz"  # written by `make gpu-prepare`
 TEST_PATHS = ("tests/sparse", "tests/test_device_paths.py")
 QUICK_TEST_PATHS = ("tests/test_device_paths.py",)
+STEPS = ("tests", "engine", "train", "online")
 
 
 @dataclass
@@ -107,6 +111,15 @@ def train_step(device: str, quick: bool, out: Path) -> StepResult:
     return StepResult("train", cmd)
 
 
+def online_step(device: str, quick: bool, out: Path, recording: Path) -> StepResult:
+    cmd = [sys.executable, "bench/online_replay.py", "replay", "--recording", str(recording), "--device", device,
+           "--methods", "ins_np+unc", "--json", str(out / "online.json"), *(["--frames", "6"] if quick else [])]  # fmt: skip
+    step = StepResult("online", cmd)
+    if not recording.is_file():
+        step.note = f"not run: no recording at {recording} (make gpu-prepare writes it)"
+    return step
+
+
 def _read_json(p: Path):
     try:
         return json.loads(p.read_text())
@@ -126,6 +139,12 @@ def headline(step: StepResult, out: Path) -> dict:
         return {k: _round(v) for k, v in data.items() if k in keep or k.startswith("ssc_fwd")}
     rows = data if isinstance(data, list) else [data]
     figs = {}
+    if step.name == "online":
+        for r in rows:
+            figs.update({f"{r['label']} FPS joint": _round(1e3 / r["ins_joint"]),
+                         f"{r['label']} network ms": _round(r["ins_net"]), "full network ms": _round(r["full_net"]),
+                         "joint speed-up": _round(r["full_joint"] / r["ins_joint"])})  # fmt: skip
+        return figs
     for r in rows:
         tag = f"{r.get('model')}@{r.get('voxel')} {r.get('precision', 'fp32')}"
         if "step_s" in r:
@@ -158,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="output folder (created)")
     ap.add_argument("--device", choices=["cuda", "cpu"], default="cuda")
     ap.add_argument("--quick", action="store_true", help="shrunk sizes (the CPU smoke run)")
-    ap.add_argument("--steps", nargs="+", choices=["tests", "engine", "train"], default=["tests", "engine", "train"])
+    ap.add_argument("--steps", nargs="+", choices=list(STEPS), default=list(STEPS))
+    ap.add_argument("--recording", type=Path, default=RECORDING, help="change sets for the online step (%(default)s)")
     ap.add_argument("--step-timeout", type=float, default=180.0, help="seconds per step (180)")
     args = ap.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -167,10 +187,16 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     build = {"tests": lambda: tests_step(args.device, args.quick),
              "engine": lambda: engine_step(args.device, args.quick, out),
-             "train": lambda: train_step(args.device, args.quick, out)}  # fmt: skip
+             "train": lambda: train_step(args.device, args.quick, out),
+             "online": lambda: online_step(args.device, args.quick, out, args.recording)}  # fmt: skip
     steps = []
     for name in args.steps:
-        s = run_step(build[name](), out, args.step_timeout)
+        s = build[name]()
+        if s.note.startswith("not run"):
+            steps.append(s)
+            print(f"[gpu-check] {name}: {s.note}", flush=True)
+            continue
+        s = run_step(s, out, args.step_timeout)
         s.figures = headline(s, out)
         steps.append(s)
         print(f"[gpu-check] {name}: exit {s.returncode} in {s.seconds:.1f} s", flush=True)

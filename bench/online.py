@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from insconv.data.reconstruct import MeshLabeler, ReconstructionConfig
@@ -115,11 +114,18 @@ def build(args, voxel: float, label: str, **config) -> OnlinePipeline:
                           instance_fusion=instance_fusion(args.fusion))
 
 
+def fusion_settings(kind: str) -> dict:
+    """:class:`InstanceFusion` arguments: the shipped online settings (``online``, from
+    conf/online/default.yaml) or the paper's rule (``paper``: no contact gate, no adjacency
+    merge, unassigned voxels released)."""
+    conf = OmegaConf.to_container(OmegaConf.load(Path(CONF_DIR) / "online" / "default.yaml").instance_fusion)
+    conf.pop("_target_")
+    return {**conf, **(PAPER_FUSION if kind == "paper" else {})}
+
+
 def instance_fusion(kind: str) -> InstanceFusion:
-    """The shipped online fusion settings (``online``, from conf/online/default.yaml) or the
-    paper's rule (``paper``: no contact gate, no adjacency merge, unassigned voxels released)."""
-    conf = OmegaConf.load(Path(CONF_DIR) / "online" / "default.yaml").instance_fusion
-    return instantiate(conf, **(PAPER_FUSION if kind == "paper" else {}))
+    """The instance fusion of :func:`fusion_settings` ``(kind)``."""
+    return InstanceFusion(**fusion_settings(kind))
 
 
 def full_prediction(pipe: OnlinePipeline, out, order, clusters) -> ScenePrediction:

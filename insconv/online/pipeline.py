@@ -42,7 +42,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor, check_frame_input
+from insconv.data.reconstruct import (
+    ChangeSet,
+    ReconstructionConfig,
+    TSDFReconstructor,
+    check_frame_input,
+)
 from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
 from insconv.online.clustering import InstanceClusterer
@@ -269,7 +274,7 @@ class OnlinePipeline:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Start a new sequence."""
-        self.recon = TSDFReconstructor(self.recon_config, self.labeler)
+        self._recon: TSDFReconstructor | None = None  # made by the first frame (replays need none)
         self.scene = VoxelScene(self.recon_config.voxel_size, self.feature_names)
         self.instance_fusion.reset()
         self.semantic_fusion.reset()
@@ -307,9 +312,16 @@ class OnlinePipeline:
         fusion = self.semantic_fusion.nbytes() + self.instance_fusion.nbytes()
         return self.scene.nbytes() + extra + net + fusion
 
+    @property
+    def recon(self) -> TSDFReconstructor:
+        """The sequence's TSDF volume."""
+        if self._recon is None:
+            self._recon = TSDFReconstructor(self.recon_config, self.labeler)
+        return self._recon
+
     def tsdf_nbytes(self) -> int:
-        """Bytes of the TSDF volume's voxel blocks (allocated capacity)."""
-        return self.recon.nbytes()
+        """Bytes of the TSDF volume's voxel blocks (allocated capacity; 0 before the first frame)."""
+        return 0 if self._recon is None else self._recon.nbytes()
 
     # --------------------------------------------------------------- one frame
     def process(self, depth: np.ndarray, color: np.ndarray, intrinsic: np.ndarray, pose: np.ndarray,
@@ -322,11 +334,20 @@ class OnlinePipeline:
         """
         where = where or f"frame {index}"
         check_frame_input(depth, pose, self.recon_config, where)
-        cfg = self.config
-        rec = FrameRecord(index)
         timer = _Timer(self.device)
         with timer("tsdf"):
             cs = self.recon.integrate(depth, color, intrinsic, pose, where=where)
+        return self.process_changes(cs, intrinsic, pose, depth.shape[:2], index, timer)
+
+    def process_changes(self, cs: ChangeSet, intrinsic: np.ndarray, pose: np.ndarray, image_hw: tuple[int, int],
+                        index: int, timer: _Timer | None = None) -> FrameRecord:  # fmt: skip
+        """The stages after the TSDF integration for a frame whose change set ``cs`` is given
+        (from :meth:`process`, or recorded: :mod:`insconv.online.replay`); ``image_hw`` =
+        (height, width) pixels of the frame. Applying ``cs`` to the voxel scene counts as ``tsdf``."""
+        cfg = self.config
+        rec = FrameRecord(index)
+        timer = timer or _Timer(self.device)
+        with timer("tsdf"):
             rows, is_new = self.scene.apply(cs.grid, cs.colors, cs.tsdf, cs.semantic, cs.instance)
             if cfg.method == "blocks" and len(cs.grid):
                 self._block_keys.extend(self._block_key(cs.grid[is_new.numpy()]))
@@ -336,7 +357,7 @@ class OnlinePipeline:
             rec.timings = timer.times
             return rec
         self.frames += 1
-        h, w = depth.shape
+        h, w = image_hw
 
         refresh = (
             cfg.incremental and self._started and cfg.refresh_every > 0
