@@ -56,6 +56,8 @@ class LevelEvaluator:
         self.instances = InstanceAPEvaluator(THING_CLASSES, min_region_size=min_region_size)
         self.clusterer = clusterer
         self.calibration = UncertaintyCalibration(thetas=(DEFAULT_THETA,))
+        # the untrained reference: 1 - the partial prediction's top softmax probability
+        self.confidence = UncertaintyCalibration(thetas=(DEFAULT_THETA,))
         self.scenes = 0
         self.voxels = 0
 
@@ -78,6 +80,8 @@ class LevelEvaluator:
         t = uncertainty_targets(pred["logits"][rows], pred["embedding"][rows], complete["logits"],
                                 complete["embedding"], corr, threshold)  # fmt: skip
         self.calibration.add(pred["uncertainty"][rows].float().cpu(), t.target.cpu())
+        top = torch.softmax(pred["logits"][rows].float(), dim=1).amax(dim=1)
+        self.confidence.add((1.0 - top).clamp(0.0, 1.0).cpu(), t.target.cpu())
 
     def compute(self, class_names: list[str]) -> dict[str, Any]:
         s = self.semantic.compute()
@@ -92,6 +96,7 @@ class LevelEvaluator:
             "ap_per_class": {v["name"]: {"ap": v["ap"], "ap50": v["ap50"], "ap25": v["ap25"]}
                              for v in ap["per_class"].values()},
             "uncertainty": self.calibration.compute() if len(self.calibration) else None,
+            "uncertainty_confidence_auroc": self.confidence.compute()["auroc"] if len(self.confidence) else None,
         }  # fmt: skip
 
 
@@ -123,12 +128,16 @@ def markdown_report(metrics: dict[str, Any]) -> str:
     unc = {t: m["uncertainty"] for t, m in levels.items() if m.get("uncertainty")}
     if unc:
         lines += ["", "Uncertainty head on the partial scenes (positive: the voxel's output still changes; "
-                  "see reliability.png):", "",
-                  "| level | voxels | AUROC | positive rate | mean prob | ECE | theta | selected | recall | precision |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "see reliability.png; AUROC of 1 - max softmax: the same labels scored by the semantic head's "
+                  "own confidence, no uncertainty head):", "",
+                  "| level | voxels | AUROC | AUROC of 1 - max softmax | positive rate | mean prob | ECE | theta | "
+                  "selected | recall | precision |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for t, u in unc.items():
+            conf = levels[t].get("uncertainty_confidence_auroc")
             for th, v in u["theta"].items():
-                lines.append(f"| {t} | {u['voxels']} | {u['auroc']:.3f} | {_pct(u['pos_rate'])} | {u['mean_prob']:.3f} | "
+                lines.append(f"| {t} | {u['voxels']} | {u['auroc']:.3f} | {'-' if conf is None else f'{conf:.3f}'} | "
+                             f"{_pct(u['pos_rate'])} | {u['mean_prob']:.3f} | "
                              f"{u['ece']:.3f} | {th} | {_pct(v['selected'])} | {_pct(v['recall'])} | "
                              f"{_pct(v['precision'])} |")  # fmt: skip
     return "\n".join(lines) + "\n"

@@ -72,6 +72,9 @@ def test_train_then_eval(tiny_cache_dir, tmp_path):
     assert metrics["levels"]["1.000"]["uncertainty"] is None and unc["voxels"] > 0
     assert 0.0 <= unc["auroc"] <= 1.0 and 0.0 < unc["pos_rate"] < 1.0 and "0.4" in unc["theta"]
     assert "Uncertainty head" in md and (ev_out / "reliability.png").stat().st_size > 1000
+    conf = metrics["levels"]["0.500"]["uncertainty_confidence_auroc"]  # the head's untrained reference
+    assert 0.0 <= conf <= 1.0 and metrics["levels"]["1.000"]["uncertainty_confidence_auroc"] is None
+    assert f"| {conf:.3f} |" in md
 
 
 def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_path):
