@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-IGNORE_LABEL = -100
+from insconv.data.labels import IGNORE_INDEX
+
 SCANNET20_TO_NYU40 = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39)
-_NYU40_TO_SCANNET20 = np.full(41, IGNORE_LABEL, dtype=np.int64)
+_NYU40_TO_SCANNET20 = np.full(41, IGNORE_INDEX, dtype=np.int64)
 _NYU40_TO_SCANNET20[list(SCANNET20_TO_NYU40)] = np.arange(len(SCANNET20_TO_NYU40))
 
 
@@ -53,7 +54,7 @@ def scannet20_to_nyu40(labels) -> np.ndarray:
 def nyu40_to_scannet20(ids) -> np.ndarray:
     """Map NYU40 ids ``[V]`` to ScanNet-20 indices; ids outside the 20 classes give -100."""
     a = _int_array(ids, "ids")
-    out = np.full(a.shape, IGNORE_LABEL, dtype=np.int64)
+    out = np.full(a.shape, IGNORE_INDEX, dtype=np.int64)
     ok = (a >= 0) & (a <= 40)
     out[ok] = _NYU40_TO_SCANNET20[a[ok]]
     return out

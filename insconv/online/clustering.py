@@ -21,10 +21,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from torch import Tensor
 
+from insconv.data.labels import IGNORE_INDEX
 from insconv.online._keys import as_tensor
 from insconv.sparse.coords import CoordIndex, check_coords, pack_keys
 
-IGNORE_LABEL = -100
 EDGE_QUERY_ROWS = 1 << 14
 """Neighbour queries per lookup when building the graph: a frame's few hundred updated voxels
 query all half-offsets at once (one lookup instead of 13), a whole scene one offset at a time."""
@@ -86,9 +86,9 @@ def _semantic(semantic, n: int) -> tuple[Tensor, Tensor | None]:
     if s.dim() != 1 or s.shape[0] != n:
         raise ValueError(f"semantic labels must have shape [N={n}], got {list(s.shape)}")
     labels = s.to(torch.int64)
-    bad = (labels < 0) & (labels != IGNORE_LABEL)
+    bad = (labels < 0) & (labels != IGNORE_INDEX)
     if bool(bad.any()):
-        raise ValueError(f"semantic labels must be >= 0 or {IGNORE_LABEL} (ignore), got {int(labels[bad][0])}")
+        raise ValueError(f"semantic labels must be >= 0 or {IGNORE_INDEX} (ignore), got {int(labels[bad][0])}")
     return labels, None
 
 
@@ -166,7 +166,7 @@ def cluster_instances(
     if n > 1 and torch.unique(keys).numel() != n:
         raise ValueError("coords contain duplicate rows; clustering needs unique voxels")
 
-    sel = _mask(mask, n, device) & (labels != IGNORE_LABEL)
+    sel = _mask(mask, n, device) & (labels != IGNORE_INDEX)
     for s in stuff_classes:
         sel &= labels != int(s)
     rows = torch.nonzero(sel).squeeze(1)

@@ -64,11 +64,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from insconv.data.labels import IGNORE_INDEX
 from insconv.incremental.growth import GrowBuffer
 from insconv.online._keys import KeyRows, as_tensor, check_keys, query_keys
 from insconv.sparse.coords import SPATIAL_BITS
 
-IGNORE_LABEL = -100
 PAPER_FUSION = {"contact_radius": None, "merge_adjacent": False, "release_unassigned": True}
 """Arguments that make :class:`InstanceFusion` follow the paper's rule (its class defaults),
 whatever a configuration sets."""
@@ -217,7 +217,7 @@ class InstanceFusion:
     def _majority(self) -> Tensor:
         """Majority label per slot ``[cap]`` (lowest class on ties, -100 without labels)."""
         maj = self._hist.argmax(dim=1)
-        return torch.where(self._hist.sum(dim=1) > 0, maj, torch.full_like(maj, IGNORE_LABEL))
+        return torch.where(self._hist.sum(dim=1) > 0, maj, torch.full_like(maj, IGNORE_INDEX))
 
     def instances(self) -> GlobalInstances:
         """Snapshot of the live instances, sorted by id."""
@@ -250,7 +250,7 @@ class InstanceFusion:
             )
         owner = self.instance_of(k)
         maj = self._majority()[owner]
-        use = (owner > 0) & (maj != IGNORE_LABEL)
+        use = (owner > 0) & (maj != IGNORE_INDEX)
         return torch.where(use, maj, lab.to(torch.int64))
 
     # ----------------------------------------------------------------- update
@@ -283,10 +283,10 @@ class InstanceFusion:
                 f"voxel_labels must be integer [N={n}], got {lab.dtype} {list(lab.shape)}"
             )
         lab = lab.to(torch.int64)
-        bad = ((lab < 0) | (lab >= self.num_classes)) & (lab != IGNORE_LABEL)
+        bad = ((lab < 0) | (lab >= self.num_classes)) & (lab != IGNORE_INDEX)
         if bool(bad.any()):
             raise ValueError(
-                f"voxel_labels must lie in [0, {self.num_classes}) or be {IGNORE_LABEL}, "
+                f"voxel_labels must lie in [0, {self.num_classes}) or be {IGNORE_INDEX}, "
                 f"got {int(lab[bad][0])}"
             )
         return k, ids, u, lab
@@ -363,7 +363,7 @@ class InstanceFusion:
         pos = self._rows.find(keys)
         found = pos >= 0
         old_owner = _at(self._owner, pos, 0)
-        old_label = torch.where(old_owner > 0, _at(self._label, pos, IGNORE_LABEL), IGNORE_LABEL)
+        old_label = torch.where(old_owner > 0, _at(self._label, pos, IGNORE_INDEX), IGNORE_INDEX)
         n_j = torch.bincount(ids, minlength=kk + 1)[1:]
         size_before = self._size.clone()
 
@@ -425,13 +425,13 @@ class InstanceFusion:
             new_owner = torch.where(ids == 0, old_owner, new_owner)
         had = old_owner > 0
         self._size.index_put_((old_owner[had],), torch.full((int(had.sum()),), -1), accumulate=True)
-        v = had & (old_label != IGNORE_LABEL)
+        v = had & (old_label != IGNORE_INDEX)
         self._hist.index_put_(
             (old_owner[v], old_label[v]), torch.full((int(v.sum()),), -1), accumulate=True
         )
         has = new_owner > 0
         self._size.index_put_((new_owner[has],), torch.ones(int(has.sum()), dtype=torch.int64), accumulate=True)
-        v = has & (lab != IGNORE_LABEL)
+        v = has & (lab != IGNORE_INDEX)
         self._hist.index_put_(
             (new_owner[v], lab[v]), torch.ones(int(v.sum()), dtype=torch.int64), accumulate=True
         )

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from insconv.data.labels import IGNORE_INDEX
 from insconv.data.reconstruct import (
     ChangeSet,
     ReconstructionConfig,
@@ -65,7 +66,6 @@ from insconv.online.voxels import GrowArray, VoxelScene, feature_channels
 
 METHODS = ("full", "frustum", "blocks", "ins", "ins_np", "exact")
 STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
-IGNORE_LABEL = -100
 
 
 def method_label(method: str, uncertainty: bool) -> str:
@@ -562,7 +562,7 @@ class OnlinePipeline:
         sem = self.semantic_fusion.labels(keys)
         if self.config.force_majority and self.config.method != "blocks":
             sem = self.instance_fusion.force_majority_labels(keys, sem)
-        unknown = sem == IGNORE_LABEL
+        unknown = sem == IGNORE_INDEX
         sem = torch.where(unknown, torch.full_like(sem, fill_label), sem)
         inst = self.instance_fusion.instance_of(keys)
         g = self.instance_fusion.instances()
@@ -579,7 +579,7 @@ class OnlinePipeline:
             s = torch.zeros(ids.numel(), dtype=torch.float64).index_add_(0, j, p)
             cnt = torch.bincount(j, minlength=ids.numel()).clamp(min=1)
             scores = s / cnt
-        keep = labels != IGNORE_LABEL
+        keep = labels != IGNORE_INDEX
         return ScenePrediction(
             grid=self.scene.grid.copy(),
             semantic=sem.numpy(),

@@ -18,10 +18,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from insconv.data.labels import IGNORE_INDEX
 from insconv.incremental.growth import GrowBuffer
 from insconv.online._keys import KeyRows, as_tensor, check_keys, query_keys
 
-IGNORE_LABEL = -100
 MODES = ("average", "log", "latest")
 
 
@@ -147,7 +147,7 @@ class SemanticFusion:
         k = query_keys(keys)
         pos = self._rows.find(k)
         found = pos >= 0
-        out = torch.full((k.numel(),), IGNORE_LABEL, dtype=torch.int64)
+        out = torch.full((k.numel(),), IGNORE_INDEX, dtype=torch.int64)
         if bool(found.any()):
             out[found] = self._state.data[pos[found]].argmax(dim=1)
         return out
