@@ -63,8 +63,14 @@ def unpack_keys(keys: Tensor) -> Tensor:
     return torch.stack(cols[::-1], dim=1).to(torch.int32)
 
 
+def duplicate_row_error(coords: Tensor, row: int, first: int) -> ValueError:
+    """The error for ``coords[row]`` equal to the earlier ``coords[first]``."""
+    return ValueError(f"coords: row {row} {coords[row].tolist()} repeats row {first}; coordinates must be unique")
+
+
 class CoordIndex:
-    """Lookup structure over a set of unique coordinates ``[N, 4]``.
+    """Lookup structure over a set of unique coordinates ``[N, 4]`` (ValueError naming the
+    first repeated row otherwise).
 
     ``lookup(query)`` returns, for each query row, the row index of the equal coordinate or -1.
     A dense int32 grid over the bounding box (padded by ``pad`` cells) is used when it has at
@@ -98,11 +104,22 @@ class CoordIndex:
             # Flat cell numbers fit int32 unless the grid is huge (only if the limit is raised).
             self._flat_dtype = torch.int32 if cells < 2**31 else torch.int64
             grid = torch.full((cells,), -1, dtype=torch.int32, device=self.device)
-            grid[self._flat(c)] = torch.arange(self.n, dtype=torch.int32, device=self.device)
+            flat = self._flat(c)
+            rows = torch.arange(self.n, dtype=torch.int32, device=self.device)
+            grid[flat] = rows
+            lost = grid[flat] != rows  # a row another row with the same cell overwrote
+            if bool(lost.any()):
+                i = int(torch.nonzero(lost)[0])
+                j = int(grid[flat[i]])
+                raise duplicate_row_error(coords, max(i, j), min(i, j))
             self._grid = grid
         else:
             keys = pack_keys(c)
-            self._keys, self._order = torch.sort(keys)
+            self._keys, self._order = torch.sort(keys, stable=True)
+            same = self._keys[1:] == self._keys[:-1]
+            if bool(same.any()):
+                p = int(torch.nonzero(same)[0])
+                raise duplicate_row_error(coords, int(self._order[p + 1]), int(self._order[p]))
 
     @property
     def uses_dense_grid(self) -> bool:

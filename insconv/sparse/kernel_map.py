@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from insconv.sparse.coords import CoordIndex, pack_keys, unpack_keys
+from insconv.sparse.coords import CoordIndex, duplicate_row_error, pack_keys, unpack_keys
 
 
 @dataclass(frozen=True)
@@ -260,8 +260,8 @@ def downsample(coords: Tensor) -> tuple[Tensor, KernelMap]:
 
     Returns the sorted unique parent cells ``[M, 4]`` (``floor(x / 2)``) and the map from the
     ``N`` fine rows to the ``M`` parents; offset ``k = 4*ox + 2*oy + oz`` with
-    ``o = x - 2 * parent`` in ``{0, 1}^3``, matching ``conv3d(kernel_size=2, stride=2)``.
-    The transposed map restores exactly the fine sites (``conv_transpose3d``). Restrict either
+    ``o = x - 2 * parent`` in ``{0, 1}^3``, matching ``conv3d(kernel_size=2, stride=2)``;
+    ValueError naming the first repeated row of ``coords``. The transposed map restores exactly the fine sites (``conv_transpose3d``). Restrict either
     to subsets with :meth:`KernelMap.restrict`.
     """
     n = coords.shape[0]
@@ -274,7 +274,12 @@ def downsample(coords: Tensor) -> tuple[Tensor, KernelMap]:
     o = c[:, 1:] - 2 * parent[:, 1:]
     k = o[:, 0] * 4 + o[:, 1] * 2 + o[:, 2]
     keys, inverse = torch.unique(pack_keys(parent), sorted=True, return_inverse=True)
-    order = torch.argsort(k * n + inverse)
+    pair = k * n + inverse  # equal for two rows exactly when they are the same voxel
+    order = torch.argsort(pair, stable=True)
+    same = pair[order[1:]] == pair[order[:-1]]
+    if bool(same.any()):
+        p = int(torch.nonzero(same)[0])
+        raise duplicate_row_error(coords, int(order[p + 1]), int(order[p]))
     counts = torch.bincount(k, minlength=8).tolist()
     kmap = KernelMap(order, inverse[order], tuple(counts), n, keys.numel())
     return unpack_keys(keys), kmap

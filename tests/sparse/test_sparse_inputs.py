@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from sparse.sparsekit import DEVICES, random_coords
+from sparse.sparsekit import DEVICES, random_coords, surface_coords
 
 from insconv.sparse import (
     CoordIndex,
@@ -186,3 +186,27 @@ def test_map_without_pairs_gives_zero_or_bias(device):
     assert torch.equal(sparse_conv(t.feats, w, kmap, b), b.expand(len(t), 3))
     out.sum().backward()
     assert torch.equal(w.grad, torch.zeros_like(w))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dense", [True, False])
+def test_low_level_functions_refuse_duplicate_coordinates(device, dense, monkeypatch):
+    """CoordIndex (both lookup paths, hence submanifold_map) and downsample name the first
+    repeated row, for a few rows and for more than the 4096 pairs where scatter paths change."""
+    import insconv.sparse.coords as coords_module
+    from insconv.sparse import CoordIndex
+    from insconv.sparse.kernel_map import downsample
+
+    if not dense:
+        monkeypatch.setattr(coords_module, "DENSE_GRID_MAX_CELLS", 0)
+    small = torch.tensor([[0, 1, 2, 3], [0, 0, 0, 0], [0, 5, 5, 5], [0, 1, 2, 3]], dtype=torch.int32, device=device)
+    big = surface_coords(32, batch=2).to(device)  # ~8k rows
+    big = torch.cat([big, big[7:8]])  # row len(big) - 1 repeats row 7
+    for coords, row, first in ((small, 3, 0), (big, len(big) - 1, 7)):
+        msg = rf"coords: row {row} \[.*\] repeats row {first}; coordinates must be unique"
+        with pytest.raises(ValueError, match=msg):
+            CoordIndex(coords)
+        with pytest.raises(ValueError, match=msg):
+            downsample(coords)
+    unique = big[:-1]
+    assert CoordIndex(unique).uses_dense_grid == dense and downsample(unique)[1].num_pairs == len(unique)
