@@ -113,16 +113,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=100, help="boosting iterations (%(default)s)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="fit seeds (%(default)s)")
     p.add_argument("--json", type=Path, default=None, help="write the figures here")
+    p.add_argument("--score-train", type=int, default=None, metavar="K",
+                   help="score only the first K training rooms (all; scoring is most of the time on large sets)")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     cache, splits = a.cache or a.root / "cache", a.split_dir or a.root
     train, val = (room_set(cache, splits / f"scannetv2_{s}.txt") for s in ("train", "val"))
-    print(f"hand features of {len(train)} train / {len(val)} val rooms: {time.perf_counter() - t0:.1f} s")
+    scored = len(train[: a.score_train])
+    print(f"hand features of {len(train)} train / {len(val)} val rooms: {time.perf_counter() - t0:.1f} s"
+          + (f" (train figures on the first {scored})" if scored < len(train) else ""))
     runs = []
     for seed in a.seeds:
         t1 = time.perf_counter()
         model = fit(train, a.samples, a.iters, seed)
-        runs.append({"seed": seed, "train": score(model, train), "val": score(model, val),
+        runs.append({"seed": seed, "train": score(model, train[: a.score_train]), "val": score(model, val),
                      "seconds": time.perf_counter() - t1})  # fmt: skip
     print("\n| seed | train mIoU | train oAcc | val mIoU | val oAcc | fit + score s |")
     print("| --- | --- | --- | --- | --- | --- |")

@@ -34,9 +34,11 @@ def test_hand_feature_baseline_runs(tiny_cache_dir, tmp_path):
     out = tmp_path / "baseline.json"
     res = subprocess.run([sys.executable, str(BENCH / "hand_features.py"), "--cache", str(tiny_cache_dir),
                           "--split-dir", str(tiny_cache_dir), "--samples", "3000", "--iters", "5", "--seeds", "0", "1",
-                          "--json", str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)  # fmt: skip
+                          "--score-train", "2", "--json", str(out)], capture_output=True, text=True, timeout=300,
+                         cwd=tmp_path)  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     assert "hand-feature baseline: val mIoU" in res.stdout and "| 1 |" in res.stdout, res.stdout[-3000:]
+    assert "4 train / 2 val rooms" in res.stdout and "(train figures on the first 2)" in res.stdout
     runs = json.loads(out.read_text())["runs"]
     assert [r["seed"] for r in runs] == [0, 1]
     assert all(0.3 < r["train"]["miou"] <= 1.0 and 0.0 <= r["val"]["miou"] <= 1.0 for r in runs)
