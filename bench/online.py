@@ -41,7 +41,13 @@ from insconv.data.trajectory import generate_trajectory
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.instance_fusion import PAPER_FUSION, InstanceFusion
-from insconv.online.pipeline import STAGES, OnlinePipeline, PipelineConfig, ScenePrediction
+from insconv.online.pipeline import (
+    JOINT_STAGES,
+    STAGES,
+    OnlinePipeline,
+    PipelineConfig,
+    ScenePrediction,
+)
 from insconv.online.runner import evaluate_prediction, parse_method
 from insconv.online.sources import (
     IncrementalNetwork,
@@ -91,10 +97,6 @@ def bench_networks(args, method: str) -> tuple:
     torch.manual_seed(0)
     model = InsConvNet(in_channels=3, m=32, levels=7, reps=2)
     return incremental_from_model(model, method), PlainNetwork(model)
-
-
-JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
-"""Stages of an incremental frame's joint (semantic + instance) time: all but the TSDF."""
 
 
 def build(args, voxel: float, label: str, **config) -> OnlinePipeline:

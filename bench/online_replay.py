@@ -28,7 +28,7 @@ from insconv.data.reconstruct import ReconstructionConfig
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.instance_fusion import InstanceFusion
-from insconv.online.pipeline import STAGES, OnlinePipeline, PipelineConfig
+from insconv.online.pipeline import JOINT_STAGES, STAGES, OnlinePipeline, PipelineConfig
 from insconv.online.replay import Recording, load_recording, replay, save_recording
 from insconv.online.runner import parse_method
 from insconv.online.sources import (
@@ -37,9 +37,6 @@ from insconv.online.sources import (
     incremental_from_model,
     load_artifact,
 )
-
-JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
-"""Stages of a frame's joint (semantic + instance) time: all but the TSDF."""
 
 
 def record(args) -> Path:

@@ -66,6 +66,8 @@ from insconv.online.voxels import GrowArray, VoxelScene, feature_channels
 
 METHODS = ("full", "frustum", "blocks", "ins", "ins_np", "exact")
 STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
+JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
+"""Stages of a frame's joint (semantic + instance) time: all but the TSDF."""
 
 
 def method_label(method: str, uncertainty: bool) -> str:
