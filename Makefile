@@ -1,7 +1,7 @@
 # Entry points used by the README and CI. `make setup` is idempotent and runs first.
 PY := .venv/bin/python
 
-.PHONY: setup train test test-all lint bench gpu-prepare gpu-check
+.PHONY: setup train test test-all lint bench results gpu-prepare gpu-check
 
 setup:
 	@bash .ci/setup.sh
@@ -20,6 +20,10 @@ lint: setup
 
 bench: setup
 	$(PY) bench/sparse_conv.py
+
+# docs/RESULTS.md: the paper's ablations over three training seeds (trains and exports what is missing)
+results: setup
+	bash bench/results.sh
 
 # The GPU check (docs/BENCHMARKS.md, "GPU"): `gpu-prepare` here (pytest's wheels for a GPU
 # machine without it, and a 2 cm online run's change sets: the TSDF needs open3d, which the GPU

@@ -3,6 +3,7 @@
 #   python eval.py --config-name online artifact=artifacts/m32 online.methods='[ins_np+unc,full]'
 #   python eval.py --config-name online mode=ablation artifact=artifacts/m32 \
 #       online.ablation.no_consistency.artifact=artifacts/m32_no_consistency
+#   (over seeds: 'artifact=artifacts/m32_s${seed}' ... 'online.ablation.seeds=[42,43,44]'; bash bench/results.sh)
 # (python -m insconv.tasks.online ... is the same without eval.py.)
 defaults:
   - online: default

@@ -67,3 +67,36 @@ def test_train_step_main_job_runs(tiny_cache_dir, tmp_path):
     assert main["groups_per_step"] == 2 and main["loader_s_per_group"] > 0 and main["step_s"] > 0
     assert main["conv_gflop_step"] > 0 and main["gemm_peak_gflops"] > 0
     assert "loader" in res.stdout and "GEMM peak" in res.stdout
+
+
+def test_results_script_trains_exports_and_tabulates_over_seeds(tiny_cache_dir, tmp_path):
+    """bench/results.sh end to end on tiny settings: two seeds x (main, no consistency) trained
+    and exported, the ablation over both seeds written with spreads and the models' note."""
+    import os
+
+    from online.onlinekit import write_tiny_dataset
+    from trainkit import tiny_overrides
+
+    repo = BENCH.parent
+    root = tmp_path / "online_ds"
+    write_tiny_dataset(root, n=3)
+    train = [o for o in tiny_overrides(tiny_cache_dir, tmp_path) if not o.startswith(("hydra.", "paths.output_dir"))]
+    ablation = [f"data.root={root}", "online.reconstruction.voxel_size=0.1", "online.clustering.min_size=3",
+                "online.eval.min_region_size=3", "online.pipeline.refresh_every=3"]  # fmt: skip
+    results = tmp_path / "docs" / "RESULTS.md"
+    env = dict(os.environ, PY=sys.executable, SEEDS="1 2", RUNS=str(tmp_path / "runs"), ART=str(tmp_path / "art"),
+               OUT=str(tmp_path / "out"), RESULTS=str(results), SCENES="null", FRAME_STEP="1",
+               TRAIN_OVERRIDES=" ".join([*train, "trainer.max_epochs=1", "validate_best=false"]),
+               EXPORT_OVERRIDES="export=quick", ABLATION_OVERRIDES=" ".join(ablation), WANDB_MODE="offline")  # fmt: skip
+    res = subprocess.run(["bash", str(BENCH / "results.sh")], cwd=repo, env=env, capture_output=True, text=True,
+                         timeout=900)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-4000:]
+    for kind in ("main", "no_consistency"):
+        for seed in (1, 2):
+            assert (tmp_path / "runs" / f"{kind}_s{seed}" / "train.json").is_file()
+            assert (tmp_path / "art" / f"{kind}_s{seed}" / "format.json").is_file()
+    text = results.read_text()
+    assert "model sets: 2 (training seeds 1, 2)" in text and "Written by bash bench/results.sh" in text
+    assert "## Table 6" in text and "Not run" not in text and " +- " in text
+    summary = json.loads((tmp_path / "out" / "ablation" / "ablation.json").read_text())
+    assert [s["seed"] for s in summary["model_sets"]] == [1, 2]

@@ -69,6 +69,8 @@ ablation:                      # mode=ablation: paper Tables 4-7 on the syntheti
   scenes: null
   max_frames: null
   frame_step: 1
+  seeds: null                  # training seeds, e.g. [42,43,44]: '{seed}' in artifact= / checkpoint= and in
+                               #   no_consistency's path is filled with each; tables give mean +- std over them
   results: docs/RESULTS.md
   note: null                   # a line for the results header (e.g. how the models were trained)
   no_consistency:              # Table 6: the model trained without the consistency loss

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +20,43 @@ from insconv.online.pipeline import STAGES, ScenePrediction
 TABLE3_STAGES = (("network", "Network"), ("clustering", "Clust."), ("fusion", "Fusion"), ("semantic", "Sem."))
 
 
+@dataclass(frozen=True)
+class Spread:
+    """One quantity measured over repeats (training seeds): a table cell ``mean +- std``."""
+
+    values: tuple[float, ...]
+
+    @classmethod
+    def of(cls, values: Iterable[Any]) -> Spread:
+        """The defined values (None and NaN dropped)."""
+        return cls(tuple(float(v) for v in values if v is not None and not math.isnan(float(v))))
+
+    @property
+    def mean(self) -> float | None:
+        return float(np.mean(self.values)) if self.values else None
+
+    @property
+    def std(self) -> float | None:
+        """Sample standard deviation (ddof 1); None under two values."""
+        return float(np.std(self.values, ddof=1)) if len(self.values) > 1 else None
+
+    @property
+    def sem(self) -> float | None:
+        """Standard error of the mean; None under two values."""
+        return None if self.std is None else self.std / math.sqrt(len(self.values))
+
+    def text(self, digits: int = 1) -> str:
+        if not self.values:
+            return "-"
+        if self.std is None:
+            return f"{self.mean:.{digits}f}"
+        return f"{self.mean:.{digits}f} +- {self.std:.{digits}f}"
+
+
 def fmt(v: Any, digits: int = 1) -> str:
-    """A table cell: numbers rounded, None / NaN as '-'."""
+    """A table cell: numbers rounded, None / NaN as '-', a :class:`Spread` as mean +- std."""
+    if isinstance(v, Spread):
+        return v.text(digits)
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
     if isinstance(v, bool):

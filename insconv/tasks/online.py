@@ -9,6 +9,7 @@ and ScanNet submission files. Standalone: ``python -m insconv.tasks.online [over
 
 from __future__ import annotations
 
+import copy
 import logging
 from collections.abc import Callable, Mapping
 from functools import partial
@@ -20,6 +21,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from insconv.models import InsConvNet
+from insconv.online.ablation import AblationSpec, ModelSet, run_ablation
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
 from insconv.online.runner import (
     RunSettings,
@@ -199,42 +201,83 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
     return summary
 
 
-def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
-    """Paper Tables 4-7 on ``cfg.online.ablation.split``; writes ``cfg.online.ablation.results``."""
-    from insconv.online.ablation import AblationSpec, run_ablation
+def _with_source(cfg: DictConfig, artifact: Any, checkpoint: Any, model: Any) -> DictConfig:
+    """A copy of ``cfg`` whose network comes from the given artifact / checkpoint / model config."""
+    out = cfg.copy()
+    OmegaConf.set_struct(out, False)
+    out.artifact, out.checkpoint, out.model = artifact, checkpoint, model
+    return out
 
+
+def ablation_model_sets(cfg: DictConfig) -> list[ModelSet]:
+    """One :class:`ModelSet` per ``online.ablation.seeds`` entry, or the one of ``cfg`` as given.
+
+    For each seed the config's ``seed`` is set to it, so network paths that interpolate it
+    (``artifact='artifacts/m32_s${seed}'``, the same in ``online.ablation.no_consistency``) name
+    that seed's networks; a path that names the same network for every seed is refused.
+    """
+    seeds = cfg.online.ablation.get("seeds")
+    per_seed = []
+    for seed in seeds or [None]:
+        c = copy.deepcopy(cfg)
+        if seed is not None:
+            OmegaConf.set_struct(c, False)
+            c.seed = int(seed)
+        nc = c.online.ablation.no_consistency
+        per_seed.append((seed, _source(c), _source(nc), c))
+    if seeds:
+        for what, i in (("artifact= / checkpoint=", 1), ("online.ablation.no_consistency", 2)):
+            srcs = [src[i] for src in per_seed]
+            if any(srcs[0]) and len(set(srcs)) < len(srcs):
+                raise ValueError(f"online.ablation.seeds={list(seeds)}: the {what} network is the same for two seeds "
+                                 f"({srcs[0][0] or srcs[0][1] or 'a model config'}); put ${{seed}} in its path, e.g. "
+                                 "artifact='artifacts/m32_s${seed}'")  # fmt: skip
+    return [ModelSet(pipeline_factory(c), _no_consistency_factory(c), seed=None if seed is None else int(seed))
+            for seed, _, _, c in per_seed]
+
+
+def _no_consistency_factory(cfg: DictConfig) -> Callable[..., OnlinePipeline] | None:
+    """The pipeline factory of ``online.ablation.no_consistency``'s network, None without one."""
+    nc = cfg.online.ablation.no_consistency
+    if not any(_source(nc)):
+        return None
+    return pipeline_factory(_with_source(cfg, nc.get("artifact"), nc.get("checkpoint"), nc.get("model")))
+
+
+def _source(node: DictConfig) -> tuple[Any, Any, Any]:
+    """``(artifact, checkpoint, model)`` of a config node, interpolations resolved; the model
+    config as a hashable string."""
+    model = node.get("model")
+    return node.get("artifact"), node.get("checkpoint"), None if model is None else str(OmegaConf.to_container(model))
+
+
+def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
+    """Paper Tables 4-7 on ``cfg.online.ablation.split`` for every model set (training seed);
+    writes ``cfg.online.ablation.results``."""
     _setup(cfg)
     ab = cfg.online.ablation
     seqs = sequences_from_cfg(cfg, split=ab.split, max_frames=ab.max_frames, frame_step=ab.frame_step,
                               scenes=ab.get("scenes"))
-    nc = ab.no_consistency
-    no_cons = None
-    if nc.get("artifact") or nc.get("checkpoint") or nc.get("model"):
-        cfg2 = cfg.copy()
-        OmegaConf.set_struct(cfg2, False)
-        cfg2.artifact, cfg2.checkpoint, cfg2.model = nc.get("artifact"), nc.get("checkpoint"), nc.get("model")
-        no_cons = pipeline_factory(cfg2)
-    source = cfg.get("artifact") or cfg.get("checkpoint") or "random weights (model=...)"
-    d = cfg.data
-    lag = _coarse_lag(cfg.online.pipeline)
+    models = ablation_model_sets(cfg)
+    raw = OmegaConf.to_container(cfg, resolve=False)  # paths as written (with ${seed})
+    nc = raw["online"]["ablation"]["no_consistency"]
+    source = raw.get("artifact") or raw.get("checkpoint") or "random weights (model=...)"
+    d, pipe = cfg.data, cfg.online.pipeline
     setup = [
         f"command: `python eval.py --config-name online {' '.join(_overrides())}`".rstrip(),
         f"data: `{d.root}` split `{ab.split}`, {len(seqs)} sequences "
         f"({', '.join(s.name for s in seqs)}), frame step {ab.frame_step}, max frames {ab.max_frames}",
         f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "
         f"Table 6 model: {nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
-        f"pipeline: theta {cfg.online.pipeline.theta}, context radius {cfg.online.pipeline.context_radius}, "
-        f"{f'coarse levels >= {lag[0]} every {lag[1]} steps (the coarse-lag and online-defaults rows only), ' if lag else ''}"
-        f"refresh every {cfg.online.pipeline.refresh_every} frames, "
+        f"pipeline: theta {pipe.theta}, refresh every {pipe.refresh_every} frames, "
         f"instance fusion: the paper's rule (no contact gate, no adjacency merge), alpha {cfg.online.instance_fusion.alpha}, "
         f"except the online-defaults row: {_fusion_text(cfg.online.instance_fusion)}",
     ]
     if ab.get("note"):
         setup.insert(0, f"**{ab.note}**")
     out_dir = output_dir(cfg)
-    spec = AblationSpec(pipeline_factory(cfg), seqs, settings_from_cfg(cfg, out_dir), out_dir,
-                        Path(ab.results), no_consistency=no_cons, setup=setup, device=str(cfg.get("device") or "cpu"),
-                        coarse_lag=lag)
+    spec = AblationSpec(models, seqs, settings_from_cfg(cfg, out_dir), out_dir, Path(ab.results), setup=setup,
+                        device=str(cfg.get("device") or "cpu"), our_selection=_selection_text(pipe))
     return run_ablation(spec)
 
 
@@ -247,10 +290,17 @@ def _fusion_text(fusion: DictConfig) -> str:
             f"alpha {fusion.alpha}")
 
 
-def _coarse_lag(pipe: DictConfig) -> tuple[int, int] | None:
-    """``(coarse_from, coarse_every)`` of the pipeline config when the coarse lag is on."""
+def _selection_text(pipe: DictConfig) -> str | None:
+    """The configured input selection in words, or None where it is the paper's (no context
+    ring, every level every frame)."""
+    radius = int(pipe.get("context_radius") or 0)
     every = int(pipe.get("coarse_every") or 1)
-    return None if pipe.get("coarse_from") is None or every == 1 else (int(pipe.coarse_from), every)
+    lag = None if pipe.get("coarse_from") is None or every == 1 else (int(pipe.coarse_from), every)
+    if not radius and lag is None:
+        return None
+    parts = [f"context ring {radius} voxel(s)" if radius else "no context ring",
+             f"UNet levels >= {lag[0]} every {lag[1]} steps" if lag else "every level every frame"]
+    return ", ".join(parts)
 
 
 def _overrides() -> list[str]:

@@ -327,17 +327,28 @@ def test_stage_settings_of_the_config_reach_the_pipeline(tmp_path):
     assert pipe.semantic_fusion.mode == "log"
     assert pipe.clusterer.min_size == 7
     # the ablation's rows fuse by the paper's rule whatever the configured fusion
-    from insconv.online.ablation import DEFAULTS, PAPER_FUSION, AblationSpec, _factories
+    from insconv.online.ablation import (
+        DEFAULTS,
+        PAPER_FUSION,
+        PAPER_SELECTION,
+        ModelSet,
+        factories,
+        ours,
+    )
 
     paper = pipeline_factory(cfg)("ins_np", True, fusion=PAPER_FUSION).instance_fusion
     assert paper.contact_radius is None and not paper.merge_adjacent and paper.release_unassigned
     assert paper.alpha == 0.8  # what the ablation does not override still comes from the config
-    record = lambda *args, **kw: kw  # noqa: E731
-    spec = AblationSpec(record, [], None, tmp_path, tmp_path / "r.md", no_consistency=record, coarse_lag=(1, 4))
-    rows = _factories(spec)
-    assert len(rows) == 10
-    assert all(make()["fusion"] == PAPER_FUSION for label, make in rows.items() if label != DEFAULTS)
-    assert rows[DEFAULTS]() == {}  # the configured pipeline: its fusion, its coarse lag
+    record = lambda *args, **kw: (args, kw)  # noqa: E731
+    rows = factories(ModelSet(record, record), our_selection=True)
+    assert len(rows) == 13
+    assert all(make()[1]["fusion"] == PAPER_FUSION for label, make in rows.items() if label != DEFAULTS)
+    assert rows[DEFAULTS]() == (("ins_np", True), {})  # the configured pipeline: its fusion, its selection
+    # the paper's rows select as the paper does; 'ours' rows keep the configured selection
+    assert rows["ins_np"]()[1] == {"fusion": PAPER_FUSION, **PAPER_SELECTION, "drift_every": 1}
+    assert rows[ours("ins_np")]()[1] == {"fusion": PAPER_FUSION, "drift_every": 1}
+    assert rows[ours("ins_np+unc")]() == (("ins_np", True), {"fusion": PAPER_FUSION})
+    assert len(factories(ModelSet(record), our_selection=False)) == 8
 
 
 def test_missing_data_root_and_bad_method_fail_clearly(tmp_path):
@@ -347,6 +358,13 @@ def test_missing_data_root_and_bad_method_fail_clearly(tmp_path):
     write_tiny_dataset(root, n=2)
     with pytest.raises(ValueError, match="unknown online method 'frustum\\+unc'"):
         run(_cfg(root, tmp_path / "out", ["frustum+unc"]))
+
+
+def _md_table(text: str, heading: str) -> dict[tuple[str, str], list[str]]:
+    """Rows of the markdown table under ``## heading``: (first, second cell) -> the other cells."""
+    section = text.split(f"## {heading}")[1].split("\n## ")[0]
+    rows = [ln.strip(" |").split(" | ") for ln in section.splitlines() if ln.startswith("| ")]
+    return {(c[0], c[1]): c[2:] for c in rows[2:]}  # after the header and the separator
 
 
 def test_ablation_writes_results_with_all_tables(tmp_path):
@@ -360,36 +378,96 @@ def test_ablation_writes_results_with_all_tables(tmp_path):
         "+online.ablation.no_consistency.model.reps=1", "+online.ablation.no_consistency.model.embed_dim=4",
     )
     summary = run(cfg)
-    # the paper's rows without the coarse lag, the configured default (1 / 4) once more
-    assert set(summary["main"]) == {"frustum", "ins", "ins_np", "exact", "full", "blocks", "ins_np+unc",
-                                    "ins_np+unc (coarse lag)", "ins_np+unc (online defaults)"}
-    assert "coarse lag (levels >= 1 every 4 steps)" in results.read_text()
-    assert "except the online-defaults row: contact gate 1 voxel(s), adjacency merge on" in results.read_text()
-    assert summary["no_consistency"]["method"] == "ins_np+unc (w/o consist.)"
-    assert summary["no_consistency"]["timing"]["frames"] == 5
-    # Table 5: one error measurement per frame after the first, for ins and ins_np
-    assert [r[0] for r in summary["table5"]] == ["w/o neighbor prop. (ins)", "ours (ins_np)"]
-    assert all(r[5] == 4 for r in summary["table5"])
+    (one,) = summary["model_sets"]
+    runs = one["runs"]
+    # the paper's selection for every row, the configured one (context ring 2, coarse lag 1 / 4) once more
+    assert set(runs) == {"frustum", "ins", "ins_np", "exact", "full", "blocks", "ins_np+unc",
+                         "ins (our selection)", "ins_np (our selection)", "ins_np+unc (our selection)",
+                         "ins_np+unc (online defaults)", "ins_np+unc (w/o consist.)",
+                         "ins_np+unc (w/o consist.) (our selection)"}
     text = results.read_text()
-    for heading in ("Table 4", "Table 5", "Table 6", "Table 7", "Beyond the paper", "Accuracy vs frames integrated"):
+    assert "ours = context ring 2 voxel(s), UNet levels >= 1 every 4 steps" in text
+    assert "except the online-defaults row: contact gate 1 voxel(s), adjacency merge on" in text
+    assert runs["ins_np+unc (w/o consist.)"]["timing"]["frames"] == 5
+    for heading in ("Table 4", "Table 5", "Table 6", "Table 7", "The paper's claims", "Beyond the paper",
+                    "Accuracy vs frames integrated"):
         assert heading in text
     assert "Not run" not in text
-    # the tables carry the runs' numbers
-    def table(heading: str) -> dict[str, list[str]]:
-        """Rows of the table under ``heading``: first cell -> the other cells."""
-        section = text.split(f"## {heading}")[1].split("\n## ")[0]
-        return {c[0]: c[1:] for c in (ln.strip(" |").split(" | ") for ln in section.splitlines() if ln.startswith("| "))}
-
-    table4 = table("Table 4")
-    for label, name in (("frustum", "w/o INS-Conv (frustum)"), ("ins_np", "INS-Conv + neighbor prop. (ins_np)"),
-                        ("exact", "full propagation (exact)"), ("full", "full forward every frame (full)")):
-        m = summary["main"][label]["metrics"]
-        assert table4[name] == [fmt(m[k]) for k in ("miou", "ap50", "ap", "ap25")], label
-    t = summary["main"]["ins_np+unc"]["timing"]
-    assert table("Table 7")["ours"][2:] == [fmt(t["network_ms"]), fmt(t["points"])]
+    # the tables carry the runs' numbers (one model set: plain values, no spread, no verdict)
+    table4 = _md_table(text, "Table 4")
+    for label, name, sel in (("frustum", "w/o INS-Conv (frustum)", "-"),
+                             ("ins_np", "INS-Conv + neighbor prop. (ins_np)", "paper"),
+                             ("ins_np (our selection)", "INS-Conv + neighbor prop. (ins_np)", "ours"),
+                             ("exact", "full propagation (exact)", "-"), ("full", "full forward every frame (full)", "-")):
+        m = runs[label]["metrics"]
+        assert table4[(name, sel)] == [fmt(m[k]) for k in ("miou", "ap50", "ap", "ap25")], label
+    t = runs["ins_np+unc"]["timing"]
+    assert _md_table(text, "Table 7")[("ours", "paper")][2:] == [fmt(t["network_ms"]), fmt(t["points"])]
+    # Table 5: one error measurement per frame after the first, for ins and ins_np, both selections
+    table5 = _md_table(text, "Table 5")
+    assert set(table5) == {(n, s) for n in ("w/o neighbor prop. (ins)", "ours (ins_np)") for s in ("paper", "ours")}
+    assert all(cells[-1] == "4" for cells in table5.values())
+    claims = _md_table(text, "The paper's claims, measured")
+    assert len(claims) == 7 and all(c[1] == "one model set: no verdict" for c in claims.values())
     assert (results.parent / "figures" / "online_curves.png").stat().st_size > 0
     assert (results.parent / "figures" / "online_timing.png").stat().st_size > 0
     assert json.loads((tmp_path / "out" / "ablation.json").read_text())["table5"]
+
+
+def test_ablation_over_seeds_gives_mean_and_spread_and_paired_claims(tmp_path):
+    from online.onlinekit import tiny_model
+
+    from insconv.incremental.artifact import write_artifact
+
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=3)
+    for kind, base in (("main", 0), ("nocons", 10)):
+        for seed in (1, 2, 3):
+            art = tmp_path / f"{kind}_s{seed}"
+            art.mkdir()
+            write_artifact(art, tiny_model(base + seed), {}, {"mode": "ins_np", "up_rule": "restrict"})
+    results = tmp_path / "RESULTS.md"
+    paper_selection = ["online.pipeline.context_radius=0", "online.pipeline.coarse_from=null"]
+    common = ["mode=ablation", f"online.ablation.results={results}", *paper_selection]
+    with pytest.raises(ValueError, match="no_consistency network is the same for two seeds"):
+        run(_cfg(root, tmp_path / "bad", ["full"], *common, "online.ablation.seeds=[1,2]",
+                 f"artifact={tmp_path}/main_s${{seed}}", f"online.ablation.no_consistency.artifact={tmp_path}/nocons_s1"))
+    summary = run(_cfg(root, tmp_path / "out", ["full"], *common, "online.ablation.seeds=[1,2,3]",
+                       f"artifact={tmp_path}/main_s${{seed}}",
+                       f"online.ablation.no_consistency.artifact={tmp_path}/nocons_s${{seed}}"))
+    sets = summary["model_sets"]
+    assert [s["seed"] for s in sets] == [1, 2, 3]
+    # the configured selection is the paper's: no 'ours' rows
+    assert not any("our selection" in label for label in sets[0]["runs"])
+    # three different networks: their Table 5 errors differ, the cell is their mean +- std
+    mse = [1e3 * np.mean([d["network"]["mse"] for d in s["runs"]["ins_np"]["drift"]]) for s in sets]
+    assert len(set(mse)) == 3
+    (row5,) = [r for r in summary["table5"] if r[:2] == ["ours (ins_np)", "paper"]]
+    assert row5[2]["values"] == pytest.approx(mse)
+    text = results.read_text()
+    assert "ours = the same" in text and "training seeds 1, 2, 3" in text and "main_s${seed}" in text
+    cell = _md_table(text, "Table 5")[("ours (ins_np)", "paper")][0]
+    assert cell == f"{np.mean(mse):.3f} +- {np.std(mse, ddof=1):.3f}"
+    # the claims pair the runs by seed: the relative MSE change ins_np / ins - 1, per model set
+    mse_ins = [1e3 * np.mean([d["network"]["mse"] for d in s["runs"]["ins"]["drift"]]) for s in sets]
+    (row,) = [r for r in summary["claims"] if r[0].startswith("neighbour propagation")]
+    assert row[2]["values"] == pytest.approx([100 * (a / b - 1) for a, b in zip(mse, mse_ins)])
+    assert row[3] in ("supported", "contradicted", "not resolved (seed spread)")
+    (row,) = [r for r in summary["claims"] if r[0].startswith("the consistency loss")]
+    assert row[2] == {"mean": None, "std": None, "values": []} and row[3] == "-"  # no AP50 of random networks
+
+
+def test_claim_verdicts_follow_the_paired_spread():
+    from insconv.online.ablation import verdict
+    from insconv.online.report import Spread
+
+    assert verdict(Spread((3.0, 4.0, 5.0)), "up") == "supported"
+    assert verdict(Spread((-3.0, 4.0, 5.0)), "up") == "not resolved (seed spread)"
+    assert verdict(Spread((0.0, 0.0, 0.0)), "down") == "contradicted"  # no change at all
+    assert verdict(Spread((-0.2, 0.1, 0.3)), "close") == "supported"
+    assert verdict(Spread((-5.0, -4.0, -6.0)), "no loss") == "contradicted"
+    assert verdict(Spread((2.0,)), "up") == "one model set: no verdict"
+    assert Spread.of([1.0, None, float("nan"), 3.0]).text() == "2.0 +- 1.4"
 
 
 def test_scene_metrics_score_masks_with_and_without_their_labels():
