@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
-from online_levels import best_time, gemm_rate, read_bandwidth
+from benchkit.floors import best_time, gemm_rate, read_bandwidth
 
 KERNEL_VOLUME = 27
 

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 import torch
-from online import add_bench_arguments, build
+from benchkit.online_room import add_bench_arguments, build
 
 from insconv.data.reconstruct import MeshLabeler
 from insconv.data.render import RoomRenderer

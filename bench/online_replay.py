@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -41,8 +40,10 @@ from insconv.online.sources import (
 
 def record(args) -> Path:
     """Integrate bench/online.py's room at ``args.voxel`` and save the change sets."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from online import bench_sequence, fusion_settings  # noqa: E402  (open3d / omegaconf: here only)
+    from benchkit.online_room import (  # open3d / omegaconf: recording only
+        bench_sequence,
+        fusion_settings,
+    )
 
     from insconv.data.reconstruct import TSDFReconstructor
     from insconv.online.replay import record_frames

@@ -38,9 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sparse_conv import BOXES, ROOM, room_points  # noqa: E402  (the reference-room builder)
+from benchkit.room import BOXES, ROOM, room_points
 
 from insconv.data.collate import collate_groups  # noqa: E402
 from insconv.data.groups import GroupBuilder, MemorySource  # noqa: E402
