@@ -26,18 +26,22 @@ import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES
 from insconv.data.reconstruct import (
     ReconstructionConfig,
     ReconstructionResult,
     pack_grid,
     reconstruct_sequence,
 )
+from insconv.data.scannet import ScanNetDataset, read_scannet_mesh, scan_frames
 from insconv.data.scene import FrameSequence, Scene
 
 CACHE_VERSION = 2  # bump when the cache layout or the reconstruction changes
@@ -295,8 +299,6 @@ def preprocess_scannet_scan(
 ) -> str:
     """Cache one ScanNet-layout scan (real or synthetic): mesh points and, when the exported
     frames exist, reconstructions. Returns 'done' or 'skipped' (already fresh)."""
-    from insconv.data.scannet import read_scannet_mesh, scan_frames
-
     scan_dir = Path(scan_dir)
     out = Path(out_root) / scan_dir.name
     if not force and is_fresh(out, params):
@@ -367,8 +369,6 @@ def run_batch(
     t0 = time.perf_counter()
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(names), desc=desc, unit="scene")
 
     def record(res: tuple[str, str, str]) -> None:
@@ -406,8 +406,6 @@ def run_batch(
 
 
 def _preprocess_one(name: str, root: str, out: str, params: CacheParams, use_tsv: bool, force: bool) -> str:
-    from insconv.data.scannet import ScanNetDataset
-
     ds = ScanNetDataset(root, None, use_tsv=use_tsv)
     d = ds.scan_dir(name)
     return preprocess_scannet_scan(d, out, params, ds.label_map, labels=d.parent.name != "scans_test", force=force)
@@ -425,10 +423,6 @@ def preprocess_scannet(
     progress: bool = True,
 ) -> BatchReport:
     """Cache every scan of a ScanNet-layout root (or a split / explicit names), resumably."""
-    from functools import partial
-
-    from insconv.data.scannet import ScanNetDataset
-
     params = params or CacheParams()
     names = list(names) if names is not None else ScanNetDataset(root, split, use_tsv=use_tsv).names
     fn = partial(_preprocess_one, root=str(root), out=str(out_root), params=params, use_tsv=use_tsv, force=force)
@@ -446,8 +440,6 @@ def dataset_statistics(cache_root: str | Path, names: Iterable[str] | None = Non
     Returns {"scenes": [{name, points, voxels, frames, new_median, new_p90, changed_median}],
     "class_voxels": int64 [20] voxel counts per ScanNet-20 class, "ignored": int}.
     """
-    from insconv.data.labels import NUM_CLASSES
-
     cache = SceneCache(cache_root)
     names = cache.names() if names is None else list(names)
     rows, hist, ignored = [], np.zeros(NUM_CLASSES, np.int64), 0
@@ -469,8 +461,6 @@ def dataset_statistics(cache_root: str | Path, names: Iterable[str] | None = Non
 
 def statistics_table(stats: dict[str, Any]) -> str:
     """Markdown tables (per scene, totals, class histogram) from `dataset_statistics`."""
-    from insconv.data.labels import SCANNET20_CLASSES
-
     rows = stats["scenes"]
     out = ["| scene | mesh points | voxels | frames | new voxels / frame (median) | (p90) | changed / frame (median) |",
            "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip

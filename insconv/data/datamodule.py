@@ -21,10 +21,13 @@ import numpy as np
 from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader
 
+from insconv.data import scenenn
+from insconv.data.cache import CacheParams, SceneCache, preprocess_scannet
 from insconv.data.collate import collate_groups
 from insconv.data.dataset import GroupDataset, GroupSampler
 from insconv.data.groups import CachedSource, CompletenessSampler, GroupBuilder
 from insconv.data.labels import NUM_CLASSES
+from insconv.data.synthetic import DEFAULT_CONFIG, SyntheticConfig, ensure_default_dataset
 from insconv.data.transforms import AugmentConfig
 
 DATASETS = ("synthetic", "scannet", "scenenn")
@@ -155,19 +158,11 @@ class InsConvDataModule(LightningDataModule):
         return self.root / "cache" if (self.root / "cache").is_dir() else self.root
 
     def _cached_names(self) -> list[str]:
-        from insconv.data.cache import SceneCache
-
         return SceneCache(self.cache_dir).names()
 
     def prepare_data(self) -> None:
         """Build the synthetic set / the cache of a raw root when missing (one process)."""
         if self.dataset == "synthetic":
-            from insconv.data.synthetic import (
-                DEFAULT_CONFIG,
-                SyntheticConfig,
-                ensure_default_dataset,
-            )
-
             cfg = DEFAULT_CONFIG if self.synthetic is None else SyntheticConfig(**self.synthetic)
             ensure_default_dataset(self.root, cfg, workers=self.build_workers)
             return
@@ -178,16 +173,10 @@ class InsConvDataModule(LightningDataModule):
                 f"{self.cache_dir}: no cached {self.dataset} scenes; set data.raw_root to the raw "
                 f"{self.dataset} folder to preprocess it, or point data.cache_dir at a cache"
             )
-        from insconv.data.cache import CacheParams
-
         params = CacheParams(voxel_size=self.builder.voxel_size)
         if self.dataset == "scannet":
-            from insconv.data.cache import preprocess_scannet
-
             report = preprocess_scannet(self.raw_root, self.cache_dir, params)
         else:
-            from insconv.data import scenenn
-
             report = scenenn.preprocess_scenenn(self.raw_root, self.cache_dir, params)
         if not report.ok:
             warnings.warn(report.summary(), stacklevel=2)

@@ -362,7 +362,7 @@ class FurnitureMesh:
 
 def _zip_resolver(zf: zipfile.ZipFile, base: str):
     """A trimesh resolver reading MTL / textures relative to the OBJ inside an open zip."""
-    from trimesh.resolvers import Resolver
+    from trimesh.resolvers import Resolver  # heavy import, on first use
 
     class _ZipResolver(Resolver):
         def __init__(self, zf: zipfile.ZipFile, base: str):

@@ -26,6 +26,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from insconv.data.cache import SceneCache
 from insconv.data.labels import IGNORE_INDEX
 from insconv.data.scene import Scene
 from insconv.data.transforms import AugmentConfig, GroupTransform, sample_transform
@@ -178,8 +179,6 @@ class CachedSource:
     """
 
     def __init__(self, root: str | Path, name: str) -> None:
-        from insconv.data.cache import SceneCache
-
         self.root = str(root)
         self.name = name
         self._cache = SceneCache(root)

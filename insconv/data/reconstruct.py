@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from insconv.data.labels import IGNORE_INDEX
 from insconv.data.scene import (
@@ -594,8 +595,6 @@ def reconstruct_sequence(
     new_c, chg_c, secs = np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n)
     it = range(n)
     if progress:
-        from tqdm import tqdm
-
         it = tqdm(it, desc=f"reconstruct {name}", unit="frame", leave=False)
     skipped: list[dict] = []
     for i in it:

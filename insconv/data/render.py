@@ -109,7 +109,7 @@ class RoomRenderer:
 
     def __init__(self, room: RoomMesh, intrinsic: np.ndarray, width: int, height: int,
                  noise: SensorNoise | None = None, seed: int = 0):
-        import open3d as o3d
+        import open3d as o3d  # heavy optional import (the GPU check's machine has none), on first use
 
         k = check_intrinsic(intrinsic, "RoomRenderer: argument 'intrinsic'")
         if int(width) <= 0 or int(height) <= 0:

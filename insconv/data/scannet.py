@@ -42,6 +42,7 @@ from insconv.data.labels import (
     scannet20_to_nyu40,
 )
 from insconv.data.ply import ply_mesh, read_ply, vertex_normals, write_ply
+from insconv.data.reconstruct import MeshLabeler
 from insconv.data.scene import (
     Frame,
     FrameSequence,
@@ -205,8 +206,6 @@ class ScanNetMesh:
 
     def labeler(self, tolerance: float):
         """Per-vertex `MeshLabeler` for label transfer to reconstructed voxels."""
-        from insconv.data.reconstruct import MeshLabeler
-
         return MeshLabeler(self.vertices, self.faces, self.semantic, self.instance, tolerance, per_vertex=True)
 
 

@@ -24,6 +24,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from insconv import __version__
 from insconv.data.cache import (
     BatchReport,
     CacheParams,
@@ -31,8 +32,12 @@ from insconv.data.cache import (
     preprocess_scannet_scan,
     run_batch,
 )
+from insconv.data.furniture import FurnitureCatalog
+from insconv.data.render import RoomRenderer, SensorNoise
+from insconv.data.rooms import generate_room
 from insconv.data.scannet import write_scannet_frames, write_scannet_mesh, write_split
 from insconv.data.scene import Frame
+from insconv.data.trajectory import generate_trajectory
 
 DATASET_VERSION = 1
 SCAN_STAMP = ".insconv_scan.json"
@@ -144,8 +149,6 @@ def _catalog(cfg: SyntheticConfig):
         return None
     key = cfg.catalog_paths
     if key not in _CATALOGS:
-        from insconv.data.furniture import FurnitureCatalog
-
         cat = FurnitureCatalog.load(paths=list(key) if key is not None else None)
         if len(cat) == 0:
             raise ValueError(f"furniture catalog {list(key) if key else 'default'}: field 'items' is empty")
@@ -167,10 +170,6 @@ def _scan_done(scan_dir: Path, cfg: SyntheticConfig, seed: int, room_type: str) 
 
 def write_synthetic_scan(scan_dir: str | Path, cfg: SyntheticConfig, seed: int, room_type: str) -> dict[str, Any]:
     """Generate, render and write one room in the ScanNet layout; returns timing / size stats."""
-    from insconv.data.render import RoomRenderer, SensorNoise
-    from insconv.data.rooms import generate_room
-    from insconv.data.trajectory import generate_trajectory
-
     scan_dir = Path(scan_dir)
     if scan_dir.exists():
         shutil.rmtree(scan_dir)
@@ -220,8 +219,6 @@ def build_synthetic_scene(name: str, root: str, cfg: SyntheticConfig, force: boo
 
 def write_notice(root: str | Path) -> Path:
     """Write the data set NOTICE (furniture credits and licences)."""
-    from insconv import __version__
-
     p = Path(root) / "NOTICE"
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(NOTICE_TEXT.format(version=__version__))

@@ -16,6 +16,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
+from scipy.ndimage import gaussian_filter1d
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from insconv.data.labels import class_index
 from insconv.data.rooms import RoomMesh
@@ -86,8 +90,6 @@ def free_space(room: RoomMesh, cell: float = 0.05, body_radius: float = 0.25):
     floor faces; blocked: not floor, or any wall / object surface between 0.1 and 2.0 m;
     free: clearance > ``body_radius``.
     """
-    from scipy import ndimage
-
     rng = np.random.default_rng(0)
     floor_id = class_index("floor")
     sem = room.face_semantic
@@ -120,8 +122,6 @@ def free_space(room: RoomMesh, cell: float = 0.05, body_radius: float = 0.25):
 
 def _smooth(pts: np.ndarray, sigma: float, closed: bool = True) -> np.ndarray:
     """Gaussian smoothing of a polyline [N,D] along N (sigma in samples; closed = periodic)."""
-    from scipy.ndimage import gaussian_filter1d
-
     if sigma <= 0:
         return pts
     return gaussian_filter1d(pts, sigma, axis=0, mode="wrap" if closed else "nearest")
@@ -281,10 +281,6 @@ def _march(dist: np.ndarray, origin: np.ndarray, cell: float, xy: np.ndarray, he
 def _plan_loop(free: np.ndarray, dist: np.ndarray, cell: float, rng: np.random.Generator,
                wall_distance: float | None) -> np.ndarray:
     """Closed path [M,2] of grid cells through the largest free component."""
-    from scipy import ndimage
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-
     lab, nlab = ndimage.label(free, structure=np.ones((3, 3)))
     if nlab == 0:
         raise ValueError("generate_trajectory: the room has no walkable free space (furniture blocks the floor)")

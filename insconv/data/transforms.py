@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 
 
 @dataclass(frozen=True)
@@ -75,8 +76,6 @@ class AugmentConfig:
 
 def _blur(noise: np.ndarray, passes: int = 3) -> np.ndarray:
     """Separable 3-tap box blur over the last three axes, ``passes`` times."""
-    from scipy.ndimage import uniform_filter1d
-
     out = noise
     for _ in range(passes):
         for ax in (1, 2, 3):

@@ -24,8 +24,10 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from insconv import __version__
 from insconv.incremental.neighbour import NeighbourWeights
 from insconv.incremental.network import IncrementalNet
+from insconv.incremental.validate import write_report
 from insconv.models.segmentation import InsConvNet
 
 FORMAT_NAME = "insconv-incremental"
@@ -134,14 +136,10 @@ def write_artifact(directory: str | Path, model: InsConvNet, neighbour: dict[str
               metadata={"format": FORMAT_NAME})
     save_file(neighbour_tensors(neighbour), str(d / FILES["neighbour"]), metadata={"format": FORMAT_NAME})
     if report is not None:
-        from insconv.incremental.validate import write_report
-
         write_report(report, d, FILES)
     files = {n: _sha256(d / n) for n in sorted(p.name for p in d.iterdir() if p.is_file())}
-    import insconv
-
     (d / FILES["format"]).write_text(json.dumps(
-        {"format": FORMAT_NAME, "version": FORMAT_VERSION, "insconv_version": insconv.__version__, "files": files},
+        {"format": FORMAT_NAME, "version": FORMAT_VERSION, "insconv_version": __version__, "files": files},
         indent=2, sort_keys=True))
     return d
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -247,8 +248,8 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
     win). Frame 0 is the reconstruction after the first ``start_frames * frame_step``
     integrations. Needs open3d (imported here only).
     """
-    import numpy as np
-
+    # the room generator, renderer and TSDF only for this builder (the runtime's import stays
+    # light); the online feature builder from insconv.online (the one import up the layers)
     from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor
     from insconv.data.render import RoomRenderer
     from insconv.data.rooms import generate_room

@@ -27,6 +27,7 @@ from insconv.incremental.network import IncrementalNet, IncrementalOutput
 from insconv.incremental.sequences import Sequence
 from insconv.metrics.approx_error import approx_error
 from insconv.models.segmentation import InsConvNet
+from insconv.plots import pyplot
 from insconv.sparse.tensor import SparseTensor
 
 
@@ -221,10 +222,7 @@ def report_markdown(report: dict) -> str:
 
 def plot_errors(report: dict, path: Path) -> None:
     """PNG of per-frame error vs frame for every mode (frames of all sequences in order)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     frames = [r for seq in report.get("sequences", []) for r in seq["frames"]]
     modes = list(frames[0]["modes"]) if frames else []

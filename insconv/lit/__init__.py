@@ -5,18 +5,15 @@ neither Lightning nor Hydra."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    import torch
+import torch
 
-    from insconv.models import InsConvNet
+from insconv.lit.checkpoint import load_network
+from insconv.models import InsConvNet
 
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> InsConvNet:
     """The trained network of a training checkpoint (eval mode), read with weights_only=True."""
-    from insconv.lit.checkpoint import load_network
-
     return load_network(path, map_location)[0]
 
 

@@ -11,6 +11,8 @@ from pathlib import Path
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 
+from insconv.plots import pyplot
+
 log = logging.getLogger(__name__)
 
 CURVE_METRICS = ("train/miou", "train/semantic_epoch", "train/total_epoch", "val/miou", "val/oacc",
@@ -107,10 +109,7 @@ def write_history(path: Path, rows: list[dict[str, float]], columns: tuple[str, 
 
 def plot_learning_curves(rows: list[dict[str, float]], path: Path) -> None:
     """PNG of train / val mIoU and val AP@50 (%, left axis) and val semantic loss (right axis)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     for key, label, style in (("train/miou", "train mIoU (augmented crops)", "-"),

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import rankdata
 
+from insconv.plots import pyplot
+
 DEFAULT_BINS = 10
 
 
@@ -96,10 +98,7 @@ def plot_reliability(results: dict[str, dict[str, Any]], path: str | Path) -> No
     """PNG: fraction positive against mean predicted probability per bin, one curve per entry
     of ``results`` (e.g. completeness levels; values from :meth:`UncertaintyCalibration.compute`),
     with the diagonal and the bin counts below."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (ax, axc) = plt.subplots(2, 1, figsize=(5.5, 6.5), dpi=110, sharex=True,
                                   gridspec_kw={"height_ratios": [3, 1]})  # fmt: skip

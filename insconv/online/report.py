@@ -16,6 +16,7 @@ from insconv.data.labels import colorize, instance_colors
 from insconv.data.ply import write_ply
 from insconv.json_io import write_json
 from insconv.online.pipeline import STAGES, ScenePrediction
+from insconv.plots import pyplot
 
 TABLE3_STAGES = (("network", "Network"), ("clustering", "Clust."), ("fusion", "Fusion"), ("semantic", "Sem."))
 
@@ -112,23 +113,13 @@ TIMING_HEADERS = ["method", "Network (ms)", "Clust. (ms)", "Fusion (ms)", "Sem. 
                   "points/frame"]  # fmt: skip
 
 
-def _pyplot():
-    """``matplotlib.pyplot`` on the non-interactive Agg backend."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save_figure(fig, path: Path) -> Path:
     """Lay out ``fig``, write it to ``path`` (parents created, 120 dpi) and close it."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -139,7 +130,7 @@ CURVE_METRICS = ("miou", "ap50")
 def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequence[str], path: Path,
                 title: str = "") -> Path:
     """One panel per metric of ``{method: [{frame, <metric>...}]}`` against frames integrated."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.5 * len(metrics), 3.4), squeeze=False)
     for ax, m in zip(axes[0], metrics):
         for label, pts in series.items():
@@ -158,7 +149,7 @@ def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequ
 
 def plot_timing_bars(timings: Mapping[str, Mapping[str, Any]], path: Path, title: str = "") -> Path:
     """Stacked per-stage mean ms per frame, one bar per method."""
-    plt = _pyplot()
+    plt = pyplot()
     labels = [k for k, t in timings.items() if t.get("frames")]
     stages = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
     fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(labels) + 2), 3.6))

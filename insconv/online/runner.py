@@ -28,13 +28,18 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
+from tqdm import tqdm
 
 from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
 from insconv.data.reconstruct import check_frame_input
+from insconv.data.scannet import ScanNetDataset
 from insconv.data.scene import FrameSequence, SkippedFrameWarning, frame_label
 from insconv.metrics.instance_ap import BENCHMARK_MIN_REGION_VERTICES, InstanceAPEvaluator
 from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
+from insconv.metrics.submission import write_instance_submission, write_semantic_submission
 from insconv.online.pipeline import (
+    METHODS,
     STAGES,
     FrameRecord,
     OnlinePipeline,
@@ -98,8 +103,6 @@ def dataset_sequences(
     Raises ``ValueError`` (naming the folder) for a missing root or split file; a scene's own
     files are read by its source's ``load()``.
     """
-    from insconv.data.scannet import ScanNetDataset
-
     ds = ScanNetDataset(root, split=split)
     names = list(scenes) if scenes else list(ds)
     if not names:
@@ -348,8 +351,6 @@ def run_interleaved(pipelines: Mapping[str, OnlinePipeline], seq: SequenceInput,
     it: Any = range(n)
     bar = None
     if st.progress:
-        from tqdm import tqdm
-
         desc = f"{next(iter(pipelines)) if len(pipelines) == 1 else f'{len(pipelines)} methods'} {seq.name}"
         bar = tqdm(it, desc=desc, unit="frame", position=position, leave=False)
         it = bar
@@ -419,8 +420,6 @@ def prediction_on_vertices(pred: ScenePrediction, vertices: np.ndarray, voxel_si
     Returns ``(semantic int64 [V], masks bool [K, V], labels int64 [K], scores float64 [K])`` for
     the ``K`` predicted instances that keep at least one vertex.
     """
-    from scipy.spatial import cKDTree
-
     if len(pred.grid) == 0:
         raise ValueError("prediction has no voxels to transfer to the mesh")
     tree = cKDTree(pred.grid.astype(np.float64) * voxel_size)
@@ -433,8 +432,6 @@ def prediction_on_vertices(pred: ScenePrediction, vertices: np.ndarray, voxel_si
 def export_submission(res: SequenceResult, vertices: np.ndarray, voxel_size: float, out_dir: Path) -> dict[str, str]:
     """ScanNet benchmark files for one scene: ``semantic/<scene>.txt`` and
     ``instance/<scene>.txt`` + masks. Returns the written paths."""
-    from insconv.metrics.submission import write_instance_submission, write_semantic_submission
-
     if res.prediction is None:
         raise ValueError(f"{res.name}: no prediction to export")
     sem, masks, labels, scores = prediction_on_vertices(res.prediction, vertices, voxel_size)
@@ -446,8 +443,6 @@ def export_submission(res: SequenceResult, vertices: np.ndarray, voxel_size: flo
 # ------------------------------------------------------------------------- several methods
 def parse_method(label: str) -> tuple[str, bool]:
     """``"ins_np+unc"`` -> ``("ins_np", True)``; ``"frustum"`` -> ``("frustum", False)``."""
-    from insconv.online.pipeline import METHODS
-
     base, _, suffix = label.partition("+")
     if base not in METHODS or suffix not in ("", "unc") or (suffix and base not in ("ins", "ins_np", "exact")):
         raise ValueError(
@@ -531,8 +526,6 @@ def run_methods(
     failed: dict[str, str] = {}
     outer: Any = None
     if st.progress and len(sequences) > 1:
-        from tqdm import tqdm
-
         outer = tqdm(sequences, desc="sequences", unit="seq")
     for item in outer if outer is not None else sequences:
         try:

@@ -17,6 +17,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from insconv import incremental
+from insconv.incremental.network import IncrementalNet
 from insconv.models import InsConvNet, SegmentationOutput
 from insconv.sparse import SparseTensor
 
@@ -191,8 +193,6 @@ def load_artifact(path: str | Path, mode: str, device: str | torch.device = "cpu
     """Load an exported artifact: ``(incremental network in mode, plain network)``."""
     if mode not in INCREMENTAL_MODES:
         raise ValueError(f"incremental mode must be one of {INCREMENTAL_MODES}, got {mode!r}")
-    from insconv import incremental
-
     net = incremental.load(path, device, mode=mode)
     return net, plain_from_incremental(net, device)
 
@@ -203,6 +203,4 @@ def incremental_from_model(model: InsConvNet, mode: str, device: str | torch.dev
     artifacts carry fitted ones)."""
     if mode not in INCREMENTAL_MODES:
         raise ValueError(f"incremental mode must be one of {INCREMENTAL_MODES}, got {mode!r}")
-    from insconv.incremental.network import IncrementalNet
-
     return IncrementalNet(model.to(torch.device(device)), mode=mode)

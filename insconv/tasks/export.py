@@ -28,6 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import DictConfig, OmegaConf
+from safetensors.torch import load_file
 
 from insconv.incremental.artifact import (
     DTYPES,
@@ -105,8 +107,6 @@ def read_network(ckpt: str | Path, model_cfg: dict | None = None, net_prefix: st
         raise ExportError(f"ckpt: {p} not found")
     hparams: dict = {}
     if p.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
         try:
             state, kind = load_file(str(p)), "safetensors state dict"
         except Exception as e:  # noqa: BLE001
@@ -193,8 +193,6 @@ def _plain(cfg: Any) -> dict:
     config works outside a Hydra run too)."""
     if isinstance(cfg, dict):
         return cfg
-    from omegaconf import DictConfig, OmegaConf
-
     out = {}
     for k in CONFIG_KEYS:
         v = cfg.get(k)

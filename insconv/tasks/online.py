@@ -11,22 +11,30 @@ from __future__ import annotations
 
 import copy
 import logging
+import time
 from collections.abc import Callable, Mapping
 from functools import partial
 from pathlib import Path
 from typing import Any
 
+import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from insconv.data.groups import feature_channels
+from insconv.lit import load_model  # the Lightning-free checkpoint reader
+from insconv.lit.checkpoint import NET_KEYS
 from insconv.models import InsConvNet
 from insconv.online.ablation import AblationSpec, ModelSet, run_ablation
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
+from insconv.online.report import write_prediction_plys, write_run_report
 from insconv.online.runner import (
     RunSettings,
     SceneSource,
     dataset_sequences,
+    export_submission,
     parse_method,
     run_methods,
 )
@@ -45,9 +53,6 @@ CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
 def _network_of_training_config(cfg: DictConfig) -> InsConvNet:
     """The network of a training model config (conf/model/*.yaml) with random weights; input
     channels from ``online.features`` where the config leaves them to the data."""
-    from insconv.data.groups import feature_channels
-    from insconv.lit.checkpoint import NET_KEYS
-
     m = cfg.model
     missing = [k for k in NET_KEYS if k != "in_channels" and m.get(k) is None]
     if missing:
@@ -59,8 +64,6 @@ def _network_of_training_config(cfg: DictConfig) -> InsConvNet:
 
 def _plain_model(cfg: DictConfig) -> InsConvNet:
     if cfg.get("checkpoint"):
-        from insconv.lit import load_model  # Lightning-free checkpoint reader
-
         return load_model(cfg.checkpoint)
     if cfg.get("model"):
         if cfg.model.get("_target_") != "insconv.models.InsConvNet":  # a training config (model=small)
@@ -151,12 +154,8 @@ def output_dir(cfg: DictConfig) -> Path:
     if cfg.get("out_dir"):
         return Path(cfg.out_dir)
     try:
-        from hydra.core.hydra_config import HydraConfig
-
         return Path(HydraConfig.get().runtime.output_dir)
     except ValueError:  # not under @hydra.main
-        import time
-
         return Path("outputs/online") / time.strftime("%Y-%m-%d_%H-%M-%S")
 
 
@@ -171,8 +170,6 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
 
     Returns ``{method: summary}`` plus ``"primary"``: the first method's final mIoU.
     """
-    from insconv.online.report import write_run_report
-
     _setup(cfg)
     out_dir = output_dir(cfg)
     oc = cfg.online
@@ -180,9 +177,6 @@ def run_online(cfg: DictConfig) -> dict[str, Any]:
     voxel = float(oc.reconstruction.voxel_size)
 
     def on_result(res, pipe: OnlinePipeline, seq) -> None:
-        from insconv.online.report import write_prediction_plys
-        from insconv.online.runner import export_submission
-
         if res.prediction is None:
             return
         tag = res.method.replace("+", "_")
@@ -306,8 +300,6 @@ def _selection_text(pipe: DictConfig) -> str | None:
 def _overrides() -> list[str]:
     """The command-line overrides of the current Hydra run (empty outside one)."""
     try:
-        from hydra.core.hydra_config import HydraConfig
-
         return list(HydraConfig.get().overrides.task)
     except Exception:  # not running under @hydra.main (e.g. compose in tests)
         return []
@@ -324,8 +316,6 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
 
 def main() -> None:
-    import hydra
-
     hydra.main(config_path=CONF_DIR, config_name="online", version_base="1.3")(run)()
 
 

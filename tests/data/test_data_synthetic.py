@@ -120,23 +120,23 @@ def test_determinism_by_seed(tmp_path):
 
 
 def test_failing_scene_is_reported_and_skipped(tmp_path, monkeypatch):
-    import insconv.data.rooms as rooms
+    import insconv.data.synthetic as synthetic  # where the generator is called
 
-    real = rooms.generate_room
+    real = synthetic.generate_room
 
     def flaky(seed, *a, **kw):
         if seed == 1:
             raise ValueError("room 1: field 'plan' is degenerate")
         return real(seed, *a, **kw)
 
-    monkeypatch.setattr(rooms, "generate_room", flaky)
+    monkeypatch.setattr(synthetic, "generate_room", flaky)
     rep = build_dataset(tmp_path, tiny_config(), workers=1, progress=False)
     assert rep.done == ["scene0000_00", "scene0002_00"]
     assert rep.failed == {"scene0001_00": "ValueError: room 1: field 'plan' is degenerate"}
     assert "FAILED scene0001_00" in rep.summary()
     assert not json.loads((tmp_path / "dataset.json").read_text())["complete"]
     assert not dataset_complete(tmp_path, tiny_config())
-    monkeypatch.setattr(rooms, "generate_room", real)
+    monkeypatch.setattr(synthetic, "generate_room", real)
     rep = build_dataset(tmp_path, tiny_config(), workers=1, progress=False)
     assert rep.done == ["scene0001_00"] and rep.ok and dataset_complete(tmp_path, tiny_config())
 
