@@ -155,12 +155,14 @@ def drift_means(run: MethodRun) -> dict[str, float] | None:
     }  # fmt: skip
 
 
-def verdict(diff: Spread, claim: str, tolerance: float = TOLERANCE) -> str:
+def verdict(diff: Spread, claim: str, tolerance: float = TOLERANCE, paper: float | None = None) -> str:
     """Whether paired differences ``diff`` (one per model set) support a claim.
 
     claim: ``"up"`` / ``"down"`` (the difference is positive / negative), ``"close"`` (within
     +-tolerance) or ``"no loss"`` (not below -tolerance). An effect counts when the mean is
     :data:`Z` standard errors away from the bound; "not resolved" when the spread covers both.
+    ``paper``: the paper's effect; an up / down effect under half its size is "weaker than the
+    paper's".
     """
     if diff.sem is None:
         return "-" if not diff.values else "one model set: no verdict"
@@ -175,6 +177,8 @@ def verdict(diff: Spread, claim: str, tolerance: float = TOLERANCE) -> str:
         ok, bad = lo >= -tolerance, hi < -tolerance
     else:
         raise ValueError(f"unknown claim kind {claim!r}")
+    if ok and paper is not None and abs(diff.mean) < abs(paper) / 2:
+        return "weaker than the paper's"
     return "supported" if ok else "contradicted" if bad else "not resolved (seed spread)"
 
 
@@ -238,24 +242,24 @@ def claims_rows(sets: _Sets, selections: Sequence[str]) -> list[list[Any]]:
     def sel(label: str, s: str) -> str:
         return label if s == "paper" or label not in (*SELECTABLE, NO_CONSISTENCY) else ours(label)
 
-    specs = [
-        ("INS-Conv beats frustum-only inference: mIoU difference ins - frustum", "+14.1 (58.0 -> 72.1)",
+    specs = [  # (claim, the paper's figures, its effect, paired values, kind, scale)
+        ("INS-Conv beats frustum-only inference: mIoU difference ins - frustum", "+14.1 (58.0 -> 72.1)", 14.1,
          lambda s: _diff(sel("ins", s), "frustum", "miou"), "up", 1.0),
-        ("... and AP50 difference ins - frustum", "+30.4 (30.5 -> 60.9)",
+        ("... and AP50 difference ins - frustum", "+30.4 (30.5 -> 60.9)", 30.4,
          lambda s: _diff(sel("ins", s), "frustum", "ap50"), "up", 1.0),
         ("neighbour propagation lowers the last-layer MSE: relative change ins_np / ins - 1 (%)", "-46 (9.3 -> 5.0)",
-         lambda s: _ratio_minus_one(sel("ins_np", s), sel("ins", s), _drift_network), "down", 100.0),
+         -46.0, lambda s: _ratio_minus_one(sel("ins_np", s), sel("ins", s), _drift_network), "down", 100.0),
         ("INS-Conv + NP is as accurate as full propagation: mIoU difference ins_np - exact", "0.0 (72.2 / 72.2)",
-         lambda s: _diff(sel("ins_np", s), "exact", "miou"), "close", 1.0),
-        ("the consistency loss raises AP50: difference ours - w/o consist.", "+1.6 (59.6 -> 61.2)",
+         None, lambda s: _diff(sel("ins_np", s), "exact", "miou"), "close", 1.0),
+        ("the consistency loss raises AP50: difference ours - w/o consist.", "+1.6 (59.6 -> 61.2)", 1.6,
          lambda s: _diff(sel("ins_np+unc", s), sel(NO_CONSISTENCY, s), "ap50"), "up", 1.0),
-        ("uncertainty selection cuts the points per frame: relative change (%)", "-66 (19990 -> 6820)",
+        ("uncertainty selection cuts the points per frame: relative change (%)", "-66 (19990 -> 6820)", -66.0,
          lambda s: _ratio_minus_one(sel("ins_np+unc", s), sel("ins_np", s), _points), "down", 100.0),
-        ("... at no accuracy loss: mIoU difference ins_np+unc - ins_np", "+0.2 (72.2 -> 72.4)",
+        ("... at no accuracy loss: mIoU difference ins_np+unc - ins_np", "+0.2 (72.2 -> 72.4)", None,
          lambda s: _diff(sel("ins_np+unc", s), sel("ins_np", s), "miou"), "no loss", 1.0),
     ]  # fmt: skip
     rows = []
-    for text, paper, get, claim, scale in specs:
+    for text, paper, effect, get, claim, scale in specs:
         row: list[Any] = [text, paper]
         for s in selections:
             try:
@@ -264,7 +268,7 @@ def claims_rows(sets: _Sets, selections: Sequence[str]) -> list[list[Any]]:
                 row += ["-", "not run"]
                 continue
             d = Spread(tuple(scale * v for v in d.values))
-            row += [d, verdict(d, claim)]
+            row += [d, verdict(d, claim, paper=effect)]
         rows.append(row)
     return rows
 
@@ -374,8 +378,9 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     md.append(md_table(claim_headers, rows_c))
     md.append(f"\nEach difference is paired by training seed (mean +- std over the model sets). An effect is "
               f"'supported' when its mean lies more than {Z:g} standard errors beyond zero in the claimed "
-              f"direction and 'contradicted' when it does not point that way at all; 'close' / 'no loss' "
-              f"claims allow {TOLERANCE:g} point of mIoU. The paper's figures are on ScanNet with m64.\n")
+              f"direction and reaches half the paper's effect ('weaker than the paper's' when it clears zero but not "
+              f"that), 'contradicted' when it does not point that way at all; 'close' / 'no loss' claims allow "
+              f"{TOLERANCE:g} point of mIoU. The paper's figures are on ScanNet with m64.\n")
 
     md.append("\n## Beyond the paper: the online defaults\n")
     rows8 = [["paper: its selection and fusion", "ins_np+unc"]]

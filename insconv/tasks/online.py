@@ -300,7 +300,7 @@ def _selection_text(pipe: DictConfig) -> str | None:
 def _overrides() -> list[str]:
     """The command-line overrides of the current Hydra run (empty outside one)."""
     try:
-        return list(HydraConfig.get().overrides.task)
+        return list(OmegaConf.to_container(HydraConfig.get().overrides.task, resolve=False))  # as typed
     except Exception:  # not running under @hydra.main (e.g. compose in tests)
         return []
 

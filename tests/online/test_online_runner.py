@@ -457,6 +457,21 @@ def test_ablation_over_seeds_gives_mean_and_spread_and_paired_claims(tmp_path):
     assert row[2] == {"mean": None, "std": None, "values": []} and row[3] == "-"  # no AP50 of random networks
 
 
+def test_ablation_header_gives_the_overrides_as_typed(tmp_path):
+    """Hydra resolves ``${seed}`` inside its record of the overrides; the header shows them raw."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from insconv.tasks.online import _overrides
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("online", overrides=["artifact=/x/m_s${seed}"], return_hydra_config=True)
+    HydraConfig().set_config(cfg)
+    try:
+        assert _overrides() == ["artifact=/x/m_s${seed}"]
+    finally:
+        HydraConfig.instance().cfg = None  # no Hydra run for the tests after this one
+
+
 def test_claim_verdicts_follow_the_paired_spread():
     from insconv.online.ablation import verdict
     from insconv.online.report import Spread
@@ -467,6 +482,9 @@ def test_claim_verdicts_follow_the_paired_spread():
     assert verdict(Spread((-0.2, 0.1, 0.3)), "close") == "supported"
     assert verdict(Spread((-5.0, -4.0, -6.0)), "no loss") == "contradicted"
     assert verdict(Spread((2.0,)), "up") == "one model set: no verdict"
+    # an effect in the claimed direction but under half the paper's size
+    assert verdict(Spread((-3.0, -4.0, -5.0)), "down", paper=-46.0) == "weaker than the paper's"
+    assert verdict(Spread((-30.0, -24.0, -27.0)), "down", paper=-46.0) == "supported"
     assert Spread.of([1.0, None, float("nan"), 3.0]).text() == "2.0 +- 1.4"
 
 
