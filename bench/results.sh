@@ -42,9 +42,11 @@ def val(kind):
     return ", ".join(f"{100 * g['value']:.1f}" for g in got)
 print(f"Models: per seed ({', '.join(seeds)}) the main job (python train.py seed=S; best val mIoU "
       f"{val('main')} %) and the same without the consistency loss (loss=no_consistency; {val('no_consistency')} %), "
-      "each exported from its best checkpoint with python -m export. Written by bash bench/results.sh.")
+      "each exported from its best checkpoint with python -m export. Written by bash bench/results.sh; "
+      "why the claims that fail here fail (measured): docs/ONLINE.md, The paper's ablations on our networks.")
 EOF
 )
+note=${note//\'/\\\'}  # a quote inside Hydra's quoted value is escaped
 seed_list="[$(echo $SEEDS | tr ' ' ',')]"
 # shellcheck disable=SC2086
 $PY eval.py --config-name online mode=ablation threads=1 \

@@ -64,6 +64,7 @@ TABLE5 = ("ins", "ins_np")
 SELECTABLE = ("ins", "ins_np", "ins_np+unc")  # the rows whose input selection can differ from the paper's
 NO_CONSISTENCY = "ins_np+unc (w/o consist.)"
 DEFAULTS = "ins_np+unc (online defaults)"
+SELECTION_NAMES = {"paper": "the paper's", "ours": "our"}
 PAPER_SELECTION = {"context_radius": 0, "coarse_from": None}
 """Pipeline overrides of the paper's input selection: no context ring, every level every frame."""
 Z = 2.0
@@ -373,7 +374,7 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     md.append("\n## The paper's claims, measured\n")
     claim_headers = ["claim", "paper"]
     for s in selections:
-        claim_headers += [f"measured, {sel_name(s)} selection", "verdict"]
+        claim_headers += [f"measured, {SELECTION_NAMES[s]} selection", "verdict"]
     rows_c = claims_rows(sets, selections)
     md.append(md_table(claim_headers, rows_c))
     md.append(f"\nEach difference is paired by training seed (mean +- std over the model sets). An effect is "
