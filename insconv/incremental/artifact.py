@@ -28,11 +28,10 @@ from insconv import __version__
 from insconv.incremental.neighbour import NeighbourWeights
 from insconv.incremental.network import IncrementalNet
 from insconv.incremental.validate import write_report
-from insconv.models.segmentation import InsConvNet
+from insconv.models.segmentation import NET_CONFIG_KEYS, InsConvNet
 
 FORMAT_NAME = "insconv-incremental"
 FORMAT_VERSION = 1
-MODEL_KEYS = ("in_channels", "m", "levels", "reps", "num_classes", "embed_dim")
 FILES = {
     "format": "format.json",
     "config": "config.json",
@@ -62,12 +61,12 @@ def check_model_config(cfg: object, where: str) -> dict[str, int]:
     fields)."""
     if not isinstance(cfg, dict):
         raise ArtifactError(f"{where}: model config must be a mapping, got {type(cfg).__name__}")
-    missing = [k for k in MODEL_KEYS if k not in cfg]
-    extra = [k for k in cfg if k not in MODEL_KEYS]
+    missing = [k for k in NET_CONFIG_KEYS if k not in cfg]
+    extra = [k for k in cfg if k not in NET_CONFIG_KEYS]
     if missing or extra:
         raise ArtifactError(f"{where}: model config fields missing {missing}, unknown {extra}")
     out = {}
-    for k in MODEL_KEYS:
+    for k in NET_CONFIG_KEYS:
         v = cfg[k]
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ArtifactError(f"{where}: model field {k!r} must be a positive int, got {v!r}")

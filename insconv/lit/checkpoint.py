@@ -12,9 +12,7 @@ from typing import Any
 
 import torch
 
-from insconv.models import InsConvNet
-
-NET_KEYS = ("in_channels", "m", "levels", "reps", "num_classes", "embed_dim")
+from insconv.models import NET_CONFIG_KEYS, InsConvNet
 
 
 def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -35,10 +33,10 @@ def load_network(path: str | Path, map_location: str | torch.device = "cpu") -> 
     """The trained :class:`InsConvNet` (eval mode) and the checkpoint's hyper-parameters."""
     ckpt = read_checkpoint(path, map_location)
     hp = dict(ckpt["hyper_parameters"])
-    missing = [k for k in NET_KEYS if k not in hp]
+    missing = [k for k in NET_CONFIG_KEYS if k not in hp]
     if missing:
         raise ValueError(f"{path}: hyper_parameters lack {missing}")
-    net = InsConvNet(**{k: int(hp[k]) for k in NET_KEYS})
+    net = InsConvNet(**{k: int(hp[k]) for k in NET_CONFIG_KEYS})
     state = {k[len("net."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
     net.load_state_dict(state)
     return net.eval(), hp

@@ -38,6 +38,11 @@ class Heads(nn.Module):
         return self.semantic(features), self.embedding(features), self.uncertainty(features).squeeze(1)
 
 
+NET_CONFIG_KEYS = ("in_channels", "m", "levels", "reps", "num_classes", "embed_dim")
+"""The constructor arguments of :class:`InsConvNet` (its ``config``, what checkpoints and
+artifacts store)."""
+
+
 class InsConvNet(nn.Module):
     """The trainable network; all constructor arguments are plain ints (checkpoint-friendly)."""
 
@@ -51,8 +56,7 @@ class InsConvNet(nn.Module):
         embed_dim: int = 8,
     ) -> None:
         super().__init__()
-        self.config = dict(in_channels=in_channels, m=m, levels=levels, reps=reps,
-                           num_classes=num_classes, embed_dim=embed_dim)
+        self.config = dict(zip(NET_CONFIG_KEYS, (in_channels, m, levels, reps, num_classes, embed_dim), strict=True))
         self.backbone = SparseUNet(in_channels, m, levels, reps)
         self.heads = Heads(m, num_classes, embed_dim)
 

@@ -114,11 +114,12 @@ TIMING_HEADERS = ["method", "Network (ms)", "Clust. (ms)", "Fusion (ms)", "Sem. 
 
 
 def _save_figure(fig, path: Path) -> Path:
-    """Lay out ``fig``, write it to ``path`` (parents created, 120 dpi) and close it."""
+    """Lay out ``fig``, write it to ``path`` (parents created, 120 dpi, cropped to what is drawn,
+    a legend outside the axes included) and close it."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     pyplot().close(fig)
     return path
 
@@ -132,18 +133,22 @@ def plot_curves(series: Mapping[str, Sequence[Mapping[str, Any]]], metrics: Sequ
     """One panel per metric of ``{method: [{frame, <metric>...}]}`` against frames integrated."""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.5 * len(metrics), 3.4), squeeze=False)
+    colors = plt.get_cmap("tab20").colors  # 20 distinct colours, then dashed lines
     for ax, m in zip(axes[0], metrics):
-        for label, pts in series.items():
+        for i, (label, pts) in enumerate(series.items()):
             xs = [p["frame"] + 1 for p in pts if p.get(m) is not None]
             ys = [p[m] for p in pts if p.get(m) is not None]
             if xs:
-                ax.plot(xs, ys, marker="o", ms=2.5, label=label)
+                ax.plot(xs, ys, marker="o", ms=2.5, label=label, color=colors[(2 * i) % 20 + (i // 10) % 2],
+                        linestyle="-" if i < 20 else "--")  # fmt: skip
         ax.set_xlabel("frames integrated")
         ax.set_ylabel(m)
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
     if title:
         fig.suptitle(title)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    if handles:  # right of the panels, not over the curves (the saved image is cropped to include it)
+        fig.legend(handles, labels, fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
     return _save_figure(fig, path)
 
 

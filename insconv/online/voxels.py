@@ -15,23 +15,23 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.data.groups import color_feature
+from insconv.data.groups import FEATURE_CHANNELS, color_feature
 from insconv.online._keys import insert, lookup
 from insconv.sparse.coords import SPATIAL_BITS, pack_keys
 
-FEATURES = {"color": 3, "tsdf": 1}  # the names of insconv.data.groups.FEATURE_CHANNELS
+ONLINE_FEATURES = ("color", "tsdf")  # the training features a change set carries (no normals)
 
 
 def feature_channels(names: Sequence[str]) -> int:
     """Number of network input channels of the feature ``names`` (see :func:`make_features`)."""
-    return sum(FEATURES[_check_name(n)] for n in names)
+    return sum(FEATURE_CHANNELS[_check_name(n)] for n in names)
 
 
 def _check_name(name: str) -> str:
-    if name not in FEATURES:
+    if name not in ONLINE_FEATURES:
         raise ValueError(
             f"input feature {name!r} is not available online (the change sets carry colour and "
-            f"tsdf, no normals); choose from {sorted(FEATURES)}"
+            f"tsdf, no normals); choose from {list(ONLINE_FEATURES)}"
         )
     return name
 

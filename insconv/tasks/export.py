@@ -33,7 +33,6 @@ from safetensors.torch import load_file
 
 from insconv.incremental.artifact import (
     DTYPES,
-    MODEL_KEYS,
     ArtifactError,
     check_model_config,
     check_state_dict,
@@ -50,7 +49,7 @@ from insconv.incremental.sequences import (
     scene_features,
 )
 from insconv.incremental.validate import calibrate, full_forward, run_sequence, summarise
-from insconv.models.segmentation import InsConvNet
+from insconv.models.segmentation import NET_CONFIG_KEYS, InsConvNet
 from insconv.tasks._hydra import torch_device
 
 log = logging.getLogger(__name__)
@@ -92,7 +91,7 @@ def _config_from(spec: Any, what: str) -> dict[str, int | None]:
     target = spec.get("_target_")
     if target is not None and target not in _MODEL_TARGETS:
         raise ExportError(f"{what}: _target_ {target!r} is not an InsConvNet (or its LightningModule)")
-    return {k: spec[k] for k in MODEL_KEYS if k in spec}
+    return {k: spec[k] for k in NET_CONFIG_KEYS if k in spec}
 
 
 def read_network(ckpt: str | Path, model_cfg: dict | None = None, net_prefix: str = "net.") -> tuple[InsConvNet, dict]:

@@ -25,8 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from insconv.data.groups import feature_channels
 from insconv.lit import load_model  # the Lightning-free checkpoint reader
-from insconv.lit.checkpoint import NET_KEYS
-from insconv.models import InsConvNet
+from insconv.models import NET_CONFIG_KEYS, InsConvNet
 from insconv.online.ablation import AblationSpec, ModelSet, run_ablation
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
 from insconv.online.report import write_prediction_plys, write_run_report
@@ -54,10 +53,10 @@ def _network_of_training_config(cfg: DictConfig) -> InsConvNet:
     """The network of a training model config (conf/model/*.yaml) with random weights; input
     channels from ``online.features`` where the config leaves them to the data."""
     m = cfg.model
-    missing = [k for k in NET_KEYS if k != "in_channels" and m.get(k) is None]
+    missing = [k for k in NET_CONFIG_KEYS if k != "in_channels" and m.get(k) is None]
     if missing:
         raise ValueError(f"model: the config ({m.get('_target_')}) lacks the network fields {missing}")
-    kw = {k: int(m[k]) for k in NET_KEYS if k != "in_channels"}
+    kw = {k: int(m[k]) for k in NET_CONFIG_KEYS if k != "in_channels"}
     in_channels = m.get("in_channels") or feature_channels(tuple(cfg.online.features))
     return InsConvNet(in_channels=int(in_channels), **kw)
 
