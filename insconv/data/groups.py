@@ -287,6 +287,43 @@ def scene_features(scene: Scene, features: Sequence[str], transform: GroupTransf
     return np.concatenate(cols, axis=1).astype(np.float32) if cols else np.zeros((len(scene), 0), np.float32)
 
 
+CHANGE_SET_FEATURES = ("color", "tsdf")
+"""The input features an online change set carries (colour and TSDF, no normals)."""
+
+
+def change_set_channels(names: Sequence[str]) -> int:
+    """Number of network input channels of the change-set features ``names`` (see
+    :func:`change_set_features`)."""
+    return sum(FEATURE_CHANNELS[_check_name(n)] for n in names)
+
+
+def _check_name(name: str) -> str:
+    if name not in CHANGE_SET_FEATURES:
+        raise ValueError(
+            f"input feature {name!r} is not available online (the change sets carry colour and "
+            f"tsdf, no normals); choose from {list(CHANGE_SET_FEATURES)}"
+        )
+    return name
+
+
+def change_set_features(names: Sequence[str], colors: np.ndarray, tsdf: np.ndarray) -> torch.Tensor:
+    """Network input features float32 ``[N, C]`` of change-set voxels in the order of ``names``,
+    as in training (:func:`scene_features` without augmentation).
+
+    ``color``: colour uint8 ``[N, 3]`` mapped to ``[-1, 1]``; ``tsdf``: the normalised TSDF
+    value ``[N]`` in ``[-1, 1]``.
+    """
+    cols = []
+    for name in names:
+        if _check_name(name) == "color":
+            cols.append(color_feature(colors))
+        else:
+            cols.append(tsdf.astype(np.float32)[:, None])
+    if not cols:
+        raise ValueError("at least one input feature is needed")
+    return torch.from_numpy(np.ascontiguousarray(np.concatenate(cols, axis=1)))
+
+
 def grid_keys(grid: np.ndarray) -> np.ndarray:
     """int64 [M] keys of int [M, 3] voxels, ordered like SparseTensor rows (x, then y, then z)."""
     g = torch.from_numpy(np.ascontiguousarray(grid, dtype=np.int32))

@@ -248,13 +248,13 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
     win). Frame 0 is the reconstruction after the first ``start_frames * frame_step``
     integrations. Needs open3d (imported here only).
     """
-    # the room generator, renderer and TSDF only for this builder (the runtime's import stays
-    # light); the online feature builder from insconv.online (the one import up the layers)
+    # the room generator, renderer, TSDF and feature builder only for this builder (the
+    # runtime's import stays light)
+    from insconv.data.groups import change_set_channels, change_set_features
     from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor
     from insconv.data.render import RoomRenderer
     from insconv.data.rooms import generate_room
     from insconv.data.trajectory import generate_trajectory
-    from insconv.online.voxels import feature_channels, make_features
 
     room = generate_room(room_seed, room_type)
     total = (num_frames + max(0, start_frames - 1)) * frame_step
@@ -278,7 +278,7 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
         np.logical_or.at(is_new, inverse, new)
         coords = torch.cat([torch.zeros(last.shape[0], 1, dtype=torch.int32),
                             torch.from_numpy(grid[last].astype(np.int32))], dim=1)
-        frames.append(Frame(coords, make_features(features, col[last], tsdf[last]), int(is_new.sum())))
+        frames.append(Frame(coords, change_set_features(features, col[last], tsdf[last]), int(is_new.sum())))
         pending.clear()
 
     first = start_frames * frame_step
@@ -291,5 +291,5 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
             if pending:
                 close()
             else:
-                frames.append(Frame(torch.zeros(0, 4, dtype=torch.int32), torch.zeros(0, feature_channels(features)), 0))
+                frames.append(Frame(torch.zeros(0, 4, dtype=torch.int32), torch.zeros(0, change_set_channels(features)), 0))
     return Sequence(f"reconstructed({room.name},vs={voxel_size})", frames)

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from insconv.data.groups import change_set_channels
 from insconv.data.labels import IGNORE_INDEX
 from insconv.data.reconstruct import (
     ChangeSet,
@@ -62,7 +63,7 @@ from insconv.online.selection import (
 )
 from insconv.online.semantic_fusion import SemanticFusion
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
-from insconv.online.voxels import GrowArray, VoxelScene, feature_channels
+from insconv.online.voxels import GrowArray, VoxelScene
 
 METHODS = ("full", "frustum", "blocks", "ins", "ins_np", "exact")
 STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
@@ -261,9 +262,9 @@ class OnlinePipeline:
             self.semantic_fusion.mode = "latest"
         self.feature_names = tuple(feature_names)
         want = network.in_channels
-        if want is not None and feature_channels(self.feature_names) != want:
+        if want is not None and change_set_channels(self.feature_names) != want:
             raise ValueError(
-                f"input features {list(self.feature_names)} give {feature_channels(self.feature_names)} "
+                f"input features {list(self.feature_names)} give {change_set_channels(self.feature_names)} "
                 f"channels but the network expects {want}"
             )
         self.measure_drift = self.reference is not None and config.method != "full" and (

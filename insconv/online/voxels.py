@@ -15,43 +15,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.data.groups import FEATURE_CHANNELS, color_feature
+from insconv.data.groups import change_set_channels, change_set_features
 from insconv.online._keys import insert, lookup
 from insconv.sparse.coords import SPATIAL_BITS, pack_keys
-
-ONLINE_FEATURES = ("color", "tsdf")  # the training features a change set carries (no normals)
-
-
-def feature_channels(names: Sequence[str]) -> int:
-    """Number of network input channels of the feature ``names`` (see :func:`make_features`)."""
-    return sum(FEATURE_CHANNELS[_check_name(n)] for n in names)
-
-
-def _check_name(name: str) -> str:
-    if name not in ONLINE_FEATURES:
-        raise ValueError(
-            f"input feature {name!r} is not available online (the change sets carry colour and "
-            f"tsdf, no normals); choose from {list(ONLINE_FEATURES)}"
-        )
-    return name
-
-
-def make_features(names: Sequence[str], colors: np.ndarray, tsdf: np.ndarray) -> Tensor:
-    """Network input features float32 ``[N, C]`` in the order of ``names``, as in training
-    (:func:`insconv.data.groups.scene_features` without augmentation).
-
-    ``color``: colour uint8 ``[N, 3]`` mapped to ``[-1, 1]``; ``tsdf``: the normalised TSDF
-    value ``[N]`` in ``[-1, 1]``.
-    """
-    cols = []
-    for name in names:
-        if _check_name(name) == "color":
-            cols.append(color_feature(colors))
-        else:
-            cols.append(tsdf.astype(np.float32)[:, None])
-    if not cols:
-        raise ValueError("at least one input feature is needed")
-    return torch.from_numpy(np.ascontiguousarray(np.concatenate(cols, axis=1)))
 
 
 class GrowArray:
@@ -89,14 +55,13 @@ class VoxelScene:
 
     Args:
         voxel_size: grid spacing in metres (voxel centre = grid * voxel_size).
-        feature_names: network input features (see :func:`make_features`).
+        feature_names: network input features (see :func:`insconv.data.groups.change_set_features`).
     """
 
     def __init__(self, voxel_size: float, feature_names: Sequence[str] = ("color",)) -> None:
         if not float(voxel_size) > 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
-        for n in feature_names:
-            _check_name(n)
+        change_set_channels(feature_names)  # refuses names a change set does not carry
         self.voxel_size = float(voxel_size)
         self.feature_names = tuple(feature_names)
         self._grid = GrowArray(np.int32, (3,))
@@ -148,7 +113,7 @@ class VoxelScene:
     def features(self, rows: Tensor | None = None) -> Tensor:
         """float32 ``[M, C]`` network input features of ``rows`` (default all)."""
         idx = slice(None) if rows is None else rows.numpy()
-        return make_features(self.feature_names, self._colors.view[idx], self._tsdf.view[idx])
+        return change_set_features(self.feature_names, self._colors.view[idx], self._tsdf.view[idx])
 
     def rows_of(self, keys: Tensor) -> Tensor:
         """Row (int64 ``[M]``) of each voxel key, -1 where unknown."""
