@@ -80,6 +80,12 @@ def ours(label: str) -> str:
     return f"{label} (our selection)"
 
 
+def selected(label: str, selection: str) -> str:
+    """The row of ``label`` under ``selection`` (``paper`` / ``ours``); rows whose input
+    selection cannot differ (frustum, exact, full, blocks) have one row."""
+    return ours(label) if selection == "ours" and label in (*SELECTABLE, NO_CONSISTENCY) else label
+
+
 @dataclass
 class ModelSet:
     """The networks of one training seed: the main model's pipeline factory
@@ -210,11 +216,11 @@ class _Sets:
         return MethodRun(label, results, {}, timing_summary([rec for r in results for rec in r.records]), 0)
 
 
-def _diff(a: str, b: str, key: str, source: str = "metrics") -> Callable[[Mapping[str, MethodRun]], float | None]:
-    """``runs -> runs[a].<source>[key] - runs[b].<source>[key]`` (None where either is)."""
+def _diff(a: str, b: str, key: str) -> Callable[[Mapping[str, MethodRun]], float | None]:
+    """``runs -> runs[a].metrics[key] - runs[b].metrics[key]`` (None where either is)."""
 
     def get(runs: Mapping[str, MethodRun]) -> float | None:
-        x, y = getattr(runs[a], source).get(key), getattr(runs[b], source).get(key)
+        x, y = runs[a].metrics.get(key), runs[b].metrics.get(key)
         return None if x is None or y is None else float(x) - float(y)
 
     return get
@@ -240,24 +246,21 @@ def claims_rows(sets: _Sets, selections: Sequence[str]) -> list[list[Any]]:
     """``[claim, paper, measured (per selection), verdict (per selection)...]``: the paper's
     claims as differences paired by model set, for the paper's selection and, when given, ours."""
 
-    def sel(label: str, s: str) -> str:
-        return label if s == "paper" or label not in (*SELECTABLE, NO_CONSISTENCY) else ours(label)
-
     specs = [  # (claim, the paper's figures, its effect, paired values, kind, scale)
         ("INS-Conv beats frustum-only inference: mIoU difference ins - frustum", "+14.1 (58.0 -> 72.1)", 14.1,
-         lambda s: _diff(sel("ins", s), "frustum", "miou"), "up", 1.0),
+         lambda s: _diff(selected("ins", s), "frustum", "miou"), "up", 1.0),
         ("... and AP50 difference ins - frustum", "+30.4 (30.5 -> 60.9)", 30.4,
-         lambda s: _diff(sel("ins", s), "frustum", "ap50"), "up", 1.0),
+         lambda s: _diff(selected("ins", s), "frustum", "ap50"), "up", 1.0),
         ("neighbour propagation lowers the last-layer MSE: relative change ins_np / ins - 1 (%)", "-46 (9.3 -> 5.0)",
-         -46.0, lambda s: _ratio_minus_one(sel("ins_np", s), sel("ins", s), _drift_network), "down", 100.0),
+         -46.0, lambda s: _ratio_minus_one(selected("ins_np", s), selected("ins", s), _drift_network), "down", 100.0),
         ("INS-Conv + NP is as accurate as full propagation: mIoU difference ins_np - exact", "0.0 (72.2 / 72.2)",
-         None, lambda s: _diff(sel("ins_np", s), "exact", "miou"), "close", 1.0),
+         None, lambda s: _diff(selected("ins_np", s), "exact", "miou"), "close", 1.0),
         ("the consistency loss raises AP50: difference ours - w/o consist.", "+1.6 (59.6 -> 61.2)", 1.6,
-         lambda s: _diff(sel("ins_np+unc", s), sel(NO_CONSISTENCY, s), "ap50"), "up", 1.0),
+         lambda s: _diff(selected("ins_np+unc", s), selected(NO_CONSISTENCY, s), "ap50"), "up", 1.0),
         ("uncertainty selection cuts the points per frame: relative change (%)", "-66 (19990 -> 6820)", -66.0,
-         lambda s: _ratio_minus_one(sel("ins_np+unc", s), sel("ins_np", s), _points), "down", 100.0),
+         lambda s: _ratio_minus_one(selected("ins_np+unc", s), selected("ins_np", s), _points), "down", 100.0),
         ("... at no accuracy loss: mIoU difference ins_np+unc - ins_np", "+0.2 (72.2 -> 72.4)", None,
-         lambda s: _diff(sel("ins_np+unc", s), sel("ins_np", s), "miou"), "no loss", 1.0),
+         lambda s: _diff(selected("ins_np+unc", s), selected("ins_np", s), "miou"), "no loss", 1.0),
     ]  # fmt: skip
     rows = []
     for text, paper, effect, get, claim, scale in specs:
@@ -286,12 +289,6 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
         per_set.append(run_methods(factories(models, spec.our_selection is not None), spec.sequences, spec.settings))
     sets = _Sets(per_set)
     nocons = sets.has(NO_CONSISTENCY)
-
-    def row_label(label: str, s: str) -> str:
-        return label if s == "paper" else ours(label)
-
-    def sel_name(s: str) -> str:
-        return "paper" if s == "paper" else "ours"
 
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -328,7 +325,7 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     rows4 = []
     for k in (*TABLE4, *EXTRA4):
         for s in selections if k in SELECTABLE else ["paper"]:
-            rows4.append([names4[k], sel_name(s) if k in SELECTABLE else "-", *acc(row_label(k, s))])
+            rows4.append([names4[k], s if k in SELECTABLE else "-", *acc(selected(k, s))])
     md.append(md_table(["method", "selection", "mIoU", "AP50", "AP", "AP25"], rows4))
     md.append("\nThe paper's rows are frustum, ins, ins_np and exact; `full` and `blocks` are our baselines. "
               "All without uncertainty selection.\n")
@@ -337,8 +334,8 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     rows5 = []
     for k, name in (("ins", "w/o neighbor prop. (ins)"), ("ins_np", "ours (ins_np)")):
         for s in selections:
-            label = row_label(k, s)
-            rows5.append([name, sel_name(s), *(sets.drift(label, q) for q in ("network", "updated", "stored", "kl")),
+            label = selected(k, s)
+            rows5.append([name, s, *(sets.drift(label, q) for q in ("network", "updated", "stored", "kl")),
                           (drift_means(per_set[0][label]) or {}).get("frames")])  # fmt: skip
     md.append(md_table(["method", "selection", "MSE network, all sites (1e-3)", "MSE updated sites (1e-3)",
                         "MSE stored outputs (1e-3)", "KL stored (1e-3)", "frames per set"], rows5, digits=3))  # fmt: skip
@@ -353,8 +350,8 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     if nocons:
         for s in selections:
             for name, label in (("w/o consist.", NO_CONSISTENCY), ("ours", "ins_np+unc")):
-                lb = row_label(label, s)
-                rows6.append([name, sel_name(s), sets.metric(lb, "ap50"), sets.metric(lb, "miou"), sets.metric(lb, "ap")])
+                lb = selected(label, s)
+                rows6.append([name, s, sets.metric(lb, "ap50"), sets.metric(lb, "miou"), sets.metric(lb, "ap")])
         md.append(md_table(["model", "selection", "AP50", "mIoU", "AP"], rows6))
         md.append("\nBoth models trained with the same seeds and recipe except the consistency weight; `ins_np+unc`.\n")
     else:
@@ -365,8 +362,8 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
     rows7 = []
     for s in selections:
         for name, k in (("w/o uncert.", "ins_np"), ("ours", "ins_np+unc")):
-            lb = row_label(k, s)
-            rows7.append([name, sel_name(s), sets.metric(lb, "miou"), sets.metric(lb, "ap50"),
+            lb = selected(k, s)
+            rows7.append([name, s, sets.metric(lb, "miou"), sets.metric(lb, "ap50"),
                           sets.timing(lb, "network_ms"), sets.timing(lb, "points")])  # fmt: skip
     md.append(md_table(["method", "selection", "mIoU", "AP50", f"network ms / frame ({spec.device})",
                         "#pts / frame"], rows7))  # fmt: skip
