@@ -27,10 +27,10 @@ import torch
 from scipy.ndimage import uniform_filter
 from sklearn.ensemble import HistGradientBoostingClassifier
 
-from insconv.data.datamodule import read_split
-from insconv.data.groups import CachedSource
 from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES, SCANNET20_CLASSES
 from insconv.data.scene import Scene
+from insconv.data.train.datamodule import read_split
+from insconv.data.train.groups import CachedSource
 from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
 
 COLUMN_CELL = 0.2  # m, xy column size

@@ -1,6 +1,6 @@
 """Incremental-inference benchmark: a full forward vs ``ins`` / ``ins_np`` / ``exact`` per frame.
 
-A synthetic furnished room (``insconv.data.rooms``) is scanned along a handheld trajectory,
+A synthetic furnished room (``insconv.data.synth.rooms``) is scanned along a handheld trajectory,
 rendered and integrated by the TSDF reconstructor; every ``--frame-step`` integrated frames
 close one change set (new surface voxels + voxels whose colour / tsdf changed). The first
 ``--start-frames`` change sets form the initial scene (``reset``); every later change set is

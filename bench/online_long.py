@@ -22,11 +22,11 @@ import numpy as np
 import torch
 from benchkit.online_room import add_bench_arguments, build
 
-from insconv.data.reconstruct import MeshLabeler
-from insconv.data.render import RoomRenderer
-from insconv.data.rooms import generate_room
+from insconv.data.recon.tsdf import MeshLabeler
 from insconv.data.scene import InMemorySequence
-from insconv.data.trajectory import generate_trajectory
+from insconv.data.synth.render import RoomRenderer
+from insconv.data.synth.rooms import generate_room
+from insconv.data.synth.trajectory import generate_trajectory
 from insconv.online.runner import RunSettings, SequenceInput, run_sequence
 
 

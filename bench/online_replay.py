@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from insconv.data.reconstruct import ReconstructionConfig
+from insconv.data.recon.tsdf import ReconstructionConfig
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.instance_fusion import InstanceFusion
@@ -45,7 +45,7 @@ def record(args) -> Path:
         fusion_settings,
     )
 
-    from insconv.data.reconstruct import TSDFReconstructor
+    from insconv.data.recon.tsdf import TSDFReconstructor
     from insconv.online.replay import record_frames
 
     _, seq, labeler = bench_sequence(args)

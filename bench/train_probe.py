@@ -27,11 +27,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from insconv.data.collate import GroupBatch, collate_groups
-from insconv.data.datamodule import read_split
-from insconv.data.groups import CachedSource, GroupBuilder, feature_channels
 from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES
-from insconv.data.transforms import AugmentConfig
+from insconv.data.train.collate import GroupBatch, collate_groups
+from insconv.data.train.datamodule import read_split
+from insconv.data.train.groups import CachedSource, GroupBuilder, feature_channels
+from insconv.data.train.transforms import AugmentConfig
 from insconv.losses import balanced_class_weights
 from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
 from insconv.models import InsConvNet, recalibrate_batchnorm

@@ -40,9 +40,9 @@ import numpy as np
 import torch
 from benchkit.room import BOXES, ROOM, room_points
 
-from insconv.data.collate import collate_groups  # noqa: E402
-from insconv.data.groups import GroupBuilder, MemorySource  # noqa: E402
 from insconv.data.scene import Scene  # noqa: E402
+from insconv.data.train.collate import collate_groups  # noqa: E402
+from insconv.data.train.groups import GroupBuilder, MemorySource  # noqa: E402
 from insconv.losses import InsConvLoss, LossTargets  # noqa: E402
 from insconv.models import InsConvNet  # noqa: E402
 

@@ -26,8 +26,8 @@ def contact_sheet(scan_dir: Path, out: Path, n: int = 4, dpi: int = 80) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from insconv.data.datasets.scannet import scan_frames
     from insconv.data.labels import colorize, instance_colors
-    from insconv.data.scannet import scan_frames
 
     seq = scan_frames(scan_dir)
     if seq is None or len(seq) == 0:
@@ -126,7 +126,7 @@ def _shrink_png(path: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     from insconv.data.cache import SceneCache, dataset_statistics, statistics_table
-    from insconv.data.scannet import write_scene_ply
+    from insconv.data.datasets.ply import write_scene_ply
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", required=True, help="data set root (scans/ and cache/)")

@@ -13,7 +13,7 @@ import argparse
 import sys
 from dataclasses import replace
 
-from insconv.data.synthetic import DEFAULT_CONFIG, ROOM_TYPES, build_dataset
+from insconv.data.synth.build import DEFAULT_CONFIG, ROOM_TYPES, build_dataset
 
 
 def main(argv: list[str] | None = None) -> int:

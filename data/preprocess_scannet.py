@@ -14,7 +14,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from insconv.data.cache import CacheParams, preprocess_scannet
+from insconv.data.cache import CacheParams
+from insconv.data.datasets.scannet_prepare import preprocess_scannet
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,7 +12,7 @@ import argparse
 import sys
 
 from insconv.data.cache import CacheParams
-from insconv.data.scenenn import preprocess_scenenn
+from insconv.data.datasets.scenenn import preprocess_scenenn
 
 
 def main(argv: list[str] | None = None) -> int:

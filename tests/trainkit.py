@@ -17,8 +17,8 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from insconv.data.cache import CacheParams, write_scene_cache
-from insconv.data.reconstruct import ReconstructionResult
-from insconv.data.scannet import write_split
+from insconv.data.datasets.scannet_write import write_split
+from insconv.data.recon.tsdf import ReconstructionResult
 from insconv.data.scene import Scene
 
 WALL, FLOOR, CABINET, BED, CHAIR, TABLE = 0, 1, 2, 3, 4, 6

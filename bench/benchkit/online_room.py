@@ -12,11 +12,11 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from insconv.data.reconstruct import MeshLabeler, ReconstructionConfig
-from insconv.data.render import RoomRenderer
-from insconv.data.rooms import generate_room
+from insconv.data.recon.tsdf import MeshLabeler, ReconstructionConfig
 from insconv.data.scene import InMemorySequence
-from insconv.data.trajectory import generate_trajectory
+from insconv.data.synth.render import RoomRenderer
+from insconv.data.synth.rooms import generate_room
+from insconv.data.synth.trajectory import generate_trajectory
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.instance_fusion import PAPER_FUSION, InstanceFusion

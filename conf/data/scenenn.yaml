@@ -1,4 +1,4 @@
-# SceneNN in the same cache layout (prepared by insconv.data.scenenn).
+# SceneNN in the same cache layout (prepared by insconv.data.datasets.scenenn).
 defaults:
   - synthetic
   - _self_

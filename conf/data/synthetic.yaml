@@ -1,5 +1,5 @@
 # The embedded synthetic rooms (24 train / 6 val, 5 cm), built on first use.
-_target_: insconv.data.datamodule.InsConvDataModule
+_target_: insconv.data.train.datamodule.InsConvDataModule
 _convert_: all
 dataset: synthetic
 root: ${paths.data_dir}/synthetic

@@ -21,7 +21,7 @@ pipeline:
 features: [color]              # network input features, as in training (color, tsdf)
 
 reconstruction:
-  _target_: insconv.data.reconstruct.ReconstructionConfig
+  _target_: insconv.data.recon.tsdf.ReconstructionConfig
   voxel_size: 0.05
   block_resolution: 8
   trunc_voxels: 4.0

@@ -238,7 +238,7 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
                            room_type: str | None = "living_room", width: int = 160, height: int = 120,
                            features: tuple[str, ...] = ("color",), frame_step: int = 1,
                            start_frames: int = 1) -> Sequence:
-    """A synthetic furnished room (:mod:`insconv.data.rooms`) scanned along a handheld
+    """A synthetic furnished room (:mod:`insconv.data.synth.rooms`) scanned along a handheld
     trajectory, rendered and integrated by the TSDF reconstructor of :mod:`insconv.data`:
     each frame's change set (new surface voxels + voxels whose colour / tsdf changed) becomes
     a :class:`Frame` with the online input features ``features`` (``color``, ``tsdf``).
@@ -250,11 +250,11 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
     """
     # the room generator, renderer, TSDF and feature builder only for this builder (the
     # runtime's import stays light)
-    from insconv.data.groups import change_set_channels, change_set_features
-    from insconv.data.reconstruct import ReconstructionConfig, TSDFReconstructor
-    from insconv.data.render import RoomRenderer
-    from insconv.data.rooms import generate_room
-    from insconv.data.trajectory import generate_trajectory
+    from insconv.data.recon.tsdf import ReconstructionConfig, TSDFReconstructor
+    from insconv.data.synth.render import RoomRenderer
+    from insconv.data.synth.rooms import generate_room
+    from insconv.data.synth.trajectory import generate_trajectory
+    from insconv.data.train.groups import change_set_channels, change_set_features
 
     room = generate_room(room_seed, room_type)
     total = (num_frames + max(0, start_frames - 1)) * frame_step

@@ -22,8 +22,8 @@ from torch import Tensor
 from torchmetrics import MeanMetric, SumMetric
 from torchmetrics.classification import BinaryAUROC
 
-from insconv.data.collate import GroupBatch
 from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
+from insconv.data.train.collate import GroupBatch
 from insconv.losses import InsConvLoss, LossTargets, uncertainty_targets
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
 from insconv.models import InsConvNet, SegmentationOutput, recalibrate_batchnorm

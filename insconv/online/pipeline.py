@@ -2,7 +2,7 @@
 
 One :meth:`OnlinePipeline.process` call per RGB-D frame:
 
-1. ``tsdf``: integrate the frame into the TSDF (:class:`insconv.data.reconstruct.TSDFReconstructor`)
+1. ``tsdf``: integrate the frame into the TSDF (:class:`insconv.data.recon.tsdf.TSDFReconstructor`)
    and apply its change set (new voxels + voxels whose features changed beyond the
    reconstruction's thresholds) to the :class:`~insconv.online.voxels.VoxelScene`.
 2. ``selection``: choose the network input (see *methods* below).
@@ -42,14 +42,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.data.groups import change_set_channels
 from insconv.data.labels import IGNORE_INDEX
-from insconv.data.reconstruct import (
+from insconv.data.recon.tsdf import (
     ChangeSet,
     ReconstructionConfig,
     TSDFReconstructor,
     check_frame_input,
 )
+from insconv.data.train.groups import change_set_channels
 from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
 from insconv.online.clustering import InstanceClusterer
@@ -223,7 +223,7 @@ class OnlinePipeline:
             :class:`PlainNetwork`.
         reconstruction: TSDF settings (voxel size, change thresholds ...).
         labeler: ground-truth label transfer for new voxels (see
-            :class:`insconv.data.reconstruct.MeshLabeler`), or None.
+            :class:`insconv.data.recon.tsdf.MeshLabeler`), or None.
         clusterer, instance_fusion, semantic_fusion: the stages (defaults: paper settings).
         reference: plain network with the same weights for drift measurement (defaults to
             ``network`` for plain methods, ``network.reference`` for incremental ones).

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from insconv.data.reconstruct import ChangeSet
+from insconv.data.recon.tsdf import ChangeSet
 
 FORMAT = 1
 _VOXEL_FIELDS = {"grid": np.int32, "colors": np.uint8, "tsdf": np.float32, "weight": np.float32,
@@ -114,7 +114,7 @@ def load_recording(path: str | Path) -> Recording:
 def record_frames(reconstructor, frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
                   ) -> list[RecordedFrame]:  # fmt: skip
     """Integrate ``(depth [H, W] m, color [H, W, 3] uint8, intrinsic, pose)`` frames with
-    ``reconstructor`` (a :class:`~insconv.data.reconstruct.TSDFReconstructor`) and keep each
+    ``reconstructor`` (a :class:`~insconv.data.recon.tsdf.TSDFReconstructor`) and keep each
     frame's change set and camera."""
     out = []
     for depth, color, intrinsic, pose in frames:

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from insconv.data.datasets.ply import write_ply
 from insconv.data.labels import colorize, instance_colors
-from insconv.data.ply import write_ply
 from insconv.json_io import write_json
 from insconv.online.pipeline import STAGES, ScenePrediction
 from insconv.plots import pyplot

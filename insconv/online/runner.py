@@ -31,9 +31,9 @@ import torch
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from insconv.data.datasets.scannet import ScanNetDataset
 from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
-from insconv.data.reconstruct import check_frame_input
-from insconv.data.scannet import ScanNetDataset
+from insconv.data.recon.tsdf import check_frame_input
 from insconv.data.scene import FrameSequence, SkippedFrameWarning, frame_label
 from insconv.metrics.instance_ap import BENCHMARK_MIN_REGION_VERTICES, InstanceAPEvaluator
 from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
@@ -56,7 +56,7 @@ class SequenceInput:
     """One sequence to run: frames, optional ground-truth label transfer, optional mesh.
 
     labeler: points float32 [N,3] -> (semantic [N], instance [N], distance [N]) (see
-    :class:`insconv.data.reconstruct.MeshLabeler`). mesh_vertices: float32 [V,3], needed for
+    :class:`insconv.data.recon.tsdf.MeshLabeler`). mesh_vertices: float32 [V,3], needed for
     the ScanNet submission export (labels are transferred from voxels to vertices).
     mesh_labels: (semantic int64 [V], instance int64 [V]) of those vertices, for the
     benchmark-protocol metrics on the mesh.
@@ -93,7 +93,7 @@ def dataset_sequences(
     Args:
         root: data set folder; split: split file to read (``None``: every scan found).
         scenes: restrict to these scene names (in this order).
-        frame_step, max_frames: frame subsampling (see :class:`insconv.data.scannet.ScanNetFrames`).
+        frame_step, max_frames: frame subsampling (see :class:`insconv.data.datasets.scannet.ScanNetFrames`).
         label_tolerance: maximum voxel-to-mesh distance (m) for ground-truth label transfer.
         labels: transfer ground truth from the labelled mesh; False for unlabelled scans (the
             mesh, when present, is still read for the submission export).

@@ -12,7 +12,7 @@ changed). INS-Conv feeds the network only with
   carried along, so no change is ever lost).
 
 A voxel dropped this frame keeps its stale network input until it is selected again or the
-next full refresh. Voxel centres follow the fixed grid of :mod:`insconv.data.reconstruct`:
+next full refresh. Voxel centres follow the fixed grid of :mod:`insconv.data.recon.tsdf`:
 ``centre = grid * voxel_size + origin`` (metres).
 """
 

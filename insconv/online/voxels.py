@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.data.groups import change_set_channels, change_set_features
+from insconv.data.train.groups import change_set_channels, change_set_features
 from insconv.online._keys import insert, lookup
 from insconv.sparse.coords import SPATIAL_BITS, pack_keys
 
@@ -55,7 +55,7 @@ class VoxelScene:
 
     Args:
         voxel_size: grid spacing in metres (voxel centre = grid * voxel_size).
-        feature_names: network input features (see :func:`insconv.data.groups.change_set_features`).
+        feature_names: network input features (see :func:`insconv.data.train.groups.change_set_features`).
     """
 
     def __init__(self, voxel_size: float, feature_names: Sequence[str] = ("color",)) -> None:

@@ -22,8 +22,8 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from insconv.data.groups import CachedSource, GroupBuilder, Member
 from insconv.data.labels import SCANNET20_CLASSES, THING_CLASSES
+from insconv.data.train.groups import CachedSource, GroupBuilder, Member
 from insconv.json_io import write_json
 from insconv.lit.checkpoint import load_network
 from insconv.losses import InsConvLoss, uncertainty_targets

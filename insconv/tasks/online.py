@@ -23,7 +23,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from insconv.data.groups import feature_channels
+from insconv.data.train.groups import feature_channels
 from insconv.lit import load_model  # the Lightning-free checkpoint reader
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
 from insconv.online.ablation import AblationSpec, ModelSet, run_ablation

@@ -20,7 +20,7 @@ WALL, FLOOR, CABINET, CHAIR, TABLE = 0, 1, 2, 4, 6
 
 @dataclass
 class TinyRoom:
-    """Same fields as insconv.data.rooms.RoomMesh."""
+    """Same fields as insconv.data.synth.rooms.RoomMesh."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -149,7 +149,7 @@ def write_tiny_scan(root, name: str = "scene0000_00", seed: int = 0, n: int = 12
     Returns (room, sequence, scan_dir)."""
     from pathlib import Path
 
-    from insconv.data.scannet import write_scannet_frames, write_scannet_mesh
+    from insconv.data.datasets.scannet_write import write_scannet_frames, write_scannet_mesh
 
     room = tiny_room(seed)
     seq = tiny_sequence(room, n, width, height)

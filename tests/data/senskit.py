@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from insconv.data.scannet import read_matrix
+from insconv.data.datasets.scannet import read_matrix
 
 
 def exported_ids(scan_dir: Path) -> list[int]:

@@ -16,14 +16,13 @@ from insconv.data.cache import (
     dataset_statistics,
     is_fresh,
     level_tag,
-    preprocess_scannet,
-    preprocess_scannet_scan,
     read_meta,
     run_batch,
     statistics_table,
 )
-from insconv.data.reconstruct import pack_grid
-from insconv.data.scannet import read_scannet_mesh, scan_files
+from insconv.data.datasets.scannet import read_scannet_mesh, scan_files
+from insconv.data.datasets.scannet_prepare import preprocess_scannet, preprocess_scannet_scan
+from insconv.data.recon.tsdf import pack_grid
 
 PARAMS = CacheParams(voxel_size=0.05, levels=(0.25, 0.5))
 

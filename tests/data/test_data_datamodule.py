@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from trainkit import write_cache
 
-from insconv.data.collate import GroupBatch
-from insconv.data.datamodule import InsConvDataModule, hash_split, read_split
+from insconv.data.train.collate import GroupBatch
+from insconv.data.train.datamodule import InsConvDataModule, hash_split, read_split
 
 
 @pytest.fixture(scope="module")

@@ -7,16 +7,8 @@ import zipfile
 
 import numpy as np
 import pytest
+from data.catalogkit import write_catalog
 
-from insconv.data import furniture as fu
-from insconv.data.furniture import (
-    FurnitureCatalog,
-    load_mapping,
-    map_item,
-    parse_properties,
-    read_catalog,
-    write_catalog,
-)
 from insconv.data.labels import (
     IGNORE_INDEX,
     NUM_CLASSES,
@@ -30,6 +22,14 @@ from insconv.data.labels import (
     instance_colors,
     nyu40_to_scannet20,
     scannet20_to_nyu40,
+)
+from insconv.data.synth import furniture as fu
+from insconv.data.synth.furniture import (
+    FurnitureCatalog,
+    load_mapping,
+    map_item,
+    parse_properties,
+    read_catalog,
 )
 
 

@@ -5,9 +5,9 @@ import pytest
 import torch
 from trainkit import box_room, partial_scenes, write_cache
 
-from insconv.data.collate import collate_groups
-from insconv.data.dataset import GroupDataset, GroupSampler
-from insconv.data.groups import (
+from insconv.data.train.collate import collate_groups
+from insconv.data.train.dataset import GroupDataset, GroupSampler
+from insconv.data.train.groups import (
     CachedSource,
     CompletenessSampler,
     GroupBuilder,
@@ -17,7 +17,7 @@ from insconv.data.groups import (
     nearest_levels,
     sweep_partial,
 )
-from insconv.data.transforms import AugmentConfig
+from insconv.data.train.transforms import AugmentConfig
 from insconv.losses._common import check_corr
 from insconv.sparse import SparseTensor
 

@@ -11,7 +11,8 @@ import numpy as np
 from data.roomkit import write_tiny_scan
 from PIL import Image
 
-from insconv.data.cache import CacheParams, preprocess_scannet_scan
+from insconv.data.cache import CacheParams
+from insconv.data.datasets.scannet_prepare import preprocess_scannet_scan
 
 SCRIPT = Path(__file__).resolve().parents[2] / "data" / "inspect_scene.py"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from insconv.data.ply import PlyData, ply_mesh, read_ply, write_ply
+from insconv.data.datasets.ply import PlyData, ply_mesh, read_ply, write_ply
 
 
 def test_ply_binary_roundtrip_all_types(tmp_path):

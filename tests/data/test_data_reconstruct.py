@@ -15,7 +15,7 @@ from data.roomkit import (
     tiny_sequence,
 )
 
-from insconv.data.reconstruct import (
+from insconv.data.recon.tsdf import (
     MeshLabeler,
     ReconstructionConfig,
     TSDFReconstructor,
@@ -156,10 +156,10 @@ def test_determinism(room, seq):
 
 def test_generated_room_coverage():
     """A room from the room generator (procedural content only) with its own trajectory."""
-    from insconv.data.render import RoomRenderer
-    from insconv.data.rooms import generate_room
     from insconv.data.scene import InMemorySequence
-    from insconv.data.trajectory import generate_trajectory
+    from insconv.data.synth.render import RoomRenderer
+    from insconv.data.synth.rooms import generate_room
+    from insconv.data.synth.trajectory import generate_trajectory
 
     room = generate_room(5, "office", use_catalog=False, size=(3.5, 3.0))
     tr = generate_trajectory(room, 50, seed=5, width=128, height=96)

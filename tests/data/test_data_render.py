@@ -8,9 +8,14 @@ import numpy as np
 import pytest
 
 from insconv.data.labels import IGNORE_INDEX, class_index
-from insconv.data.render import _AMBIENT, _LIGHTS, RGBDFrame, RoomRenderer, SensorNoise
-from insconv.data.rooms import RoomMesh, generate_room_with_layout
-from insconv.data.trajectory import free_space, generate_trajectory, look_pose, scannet_intrinsic
+from insconv.data.synth.render import _AMBIENT, _LIGHTS, RGBDFrame, RoomRenderer, SensorNoise
+from insconv.data.synth.rooms import RoomMesh, generate_room_with_layout
+from insconv.data.synth.trajectory import (
+    free_space,
+    generate_trajectory,
+    look_pose,
+    scannet_intrinsic,
+)
 
 W, H = 64, 48
 
@@ -234,7 +239,7 @@ def test_trajectory_is_seeded_smooth_and_inside_free_space(proc_room):
 
 
 def points_in_polygon_all(pts, poly) -> bool:
-    from insconv.data.rooms import points_in_polygon
+    from insconv.data.synth.rooms import points_in_polygon
 
     return bool(points_in_polygon(pts, poly).all())
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from data.catalogkit import write_catalog
 
-from insconv.data import furniture as fu
-from insconv.data.furniture import FurnitureCatalog, write_catalog
 from insconv.data.labels import IGNORE_INDEX, SCANNET20_CLASSES, THING_CLASSES, class_index
-from insconv.data.rooms import (
+from insconv.data.synth import furniture as fu
+from insconv.data.synth.furniture import FurnitureCatalog
+from insconv.data.synth.rooms import (
     ROOM_TYPES,
     OrientedBox,
     RoomMesh,

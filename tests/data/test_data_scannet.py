@@ -9,21 +9,18 @@ import pytest
 from data.roomkit import CHAIR, TABLE, WALL, tiny_room, write_tiny_scan
 from PIL import Image
 
-from insconv.data.labels import SCANNET20_CLASSES
-from insconv.data.ply import read_ply, write_ply
-from insconv.data.reconstruct import MeshLabeler
-from insconv.data.scannet import (
+from insconv.data.datasets.ply import read_ply, write_ply, write_scene_ply
+from insconv.data.datasets.scannet import (
     LabelMap,
     ScanNetDataset,
     ScanNetFrames,
     read_scannet_mesh,
     read_split,
     scan_files,
-    subdivide_faces,
-    write_scannet_mesh,
-    write_scene_ply,
-    write_split,
 )
+from insconv.data.datasets.scannet_write import subdivide_faces, write_scannet_mesh, write_split
+from insconv.data.labels import SCANNET20_CLASSES
+from insconv.data.recon.tsdf import MeshLabeler
 
 
 def test_scannet_mesh_roundtrip_equals_written(tmp_path):

@@ -8,9 +8,10 @@ from data.roomkit import CABINET, CHAIR, FLOOR, TABLE, WALL, tiny_room, tiny_seq
 from PIL import Image
 
 from insconv.data.cache import CacheParams, SceneCache
-from insconv.data.ply import vertex_normals, write_ply
-from insconv.data.scannet import read_scannet_mesh, write_scannet_mesh
-from insconv.data.scenenn import (
+from insconv.data.datasets.ply import vertex_normals, write_ply
+from insconv.data.datasets.scannet import read_scannet_mesh
+from insconv.data.datasets.scannet_write import write_scannet_mesh
+from insconv.data.datasets.scenenn import (
     SceneNNFrames,
     nyu40_id,
     preprocess_scenenn,

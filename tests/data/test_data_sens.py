@@ -9,9 +9,10 @@ import pytest
 from data.roomkit import write_tiny_scan
 from data.senskit import sens_only_copy, write_sens
 
-from insconv.data.cache import CacheParams, SceneCache, preprocess_scannet_scan, read_meta
-from insconv.data.scannet import ScanNetDataset, ScanNetFrames, scan_frames
-from insconv.data.sens import SensFrames
+from insconv.data.cache import CacheParams, SceneCache, read_meta
+from insconv.data.datasets.scannet import ScanNetDataset, ScanNetFrames, scan_frames
+from insconv.data.datasets.scannet_prepare import preprocess_scannet_scan
+from insconv.data.datasets.sens import SensFrames
 
 
 @pytest.fixture

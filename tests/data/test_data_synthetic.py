@@ -10,9 +10,14 @@ import numpy as np
 import pytest
 
 from insconv.data.cache import SceneCache
-from insconv.data.reconstruct import is_subset
-from insconv.data.scannet import ScanNetDataset, ScanNetFrames, read_scannet_mesh, scan_files
-from insconv.data.synthetic import (
+from insconv.data.datasets.scannet import (
+    ScanNetDataset,
+    ScanNetFrames,
+    read_scannet_mesh,
+    scan_files,
+)
+from insconv.data.recon.tsdf import is_subset
+from insconv.data.synth.build import (
     SCAN_STAMP,
     build_dataset,
     dataset_complete,
@@ -22,9 +27,9 @@ from insconv.data.synthetic import (
 
 
 def _room_and_renderer(cfg, seed, room_type):
-    from insconv.data.render import RoomRenderer, SensorNoise
-    from insconv.data.rooms import generate_room
-    from insconv.data.trajectory import generate_trajectory
+    from insconv.data.synth.render import RoomRenderer, SensorNoise
+    from insconv.data.synth.rooms import generate_room
+    from insconv.data.synth.trajectory import generate_trajectory
 
     room = generate_room(seed, room_type, None, size=cfg.room_size, max_objects=cfg.max_objects, use_catalog=False)
     tr = generate_trajectory(room, cfg.frames, seed=seed, width=cfg.width, height=cfg.height)
@@ -120,7 +125,7 @@ def test_determinism_by_seed(tmp_path):
 
 
 def test_failing_scene_is_reported_and_skipped(tmp_path, monkeypatch):
-    import insconv.data.synthetic as synthetic  # where the generator is called
+    import insconv.data.synth.build as synthetic  # where the generator is called
 
     real = synthetic.generate_room
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from insconv.data.transforms import (
+from insconv.data.train.transforms import (
     AugmentConfig,
     GroupTransform,
     identity_transform,

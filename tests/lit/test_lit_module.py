@@ -11,10 +11,10 @@ import torch
 from torchmetrics.classification import BinaryAUROC
 from trainkit import TRAIN_SCENES, VAL_SCENES
 
-from insconv.data.collate import collate_groups
-from insconv.data.datamodule import InsConvDataModule
-from insconv.data.dataset import GroupDataset
-from insconv.data.groups import CachedSource, GroupBuilder
+from insconv.data.train.collate import collate_groups
+from insconv.data.train.datamodule import InsConvDataModule
+from insconv.data.train.dataset import GroupDataset
+from insconv.data.train.groups import CachedSource, GroupBuilder
 from insconv.lit.module import InsConvLitModule
 from insconv.lit.schedules import WarmupCosine, cosine_with_warmup, one_cycle
 from insconv.losses import uncertainty_targets

@@ -8,8 +8,12 @@ import numpy as np
 import torch
 from data.roomkit import tiny_room, tiny_sequence
 
-from insconv.data.reconstruct import MeshLabeler, ReconstructionConfig
-from insconv.data.scannet import write_scannet_frames, write_scannet_mesh, write_split
+from insconv.data.datasets.scannet_write import (
+    write_scannet_frames,
+    write_scannet_mesh,
+    write_split,
+)
+from insconv.data.recon.tsdf import MeshLabeler, ReconstructionConfig
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.runner import SequenceInput

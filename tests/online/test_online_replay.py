@@ -12,7 +12,7 @@ import pytest
 import torch
 from online.onlinekit import tiny_clusterer, tiny_input, tiny_model, tiny_recon
 
-from insconv.data.reconstruct import TSDFReconstructor
+from insconv.data.recon.tsdf import TSDFReconstructor
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
 from insconv.online.replay import Recording, load_recording, record_frames, replay, save_recording
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, incremental_from_model
@@ -106,7 +106,7 @@ class Block(importlib.abc.MetaPathFinder):
             raise ModuleNotFoundError("open3d is blocked")
 sys.meta_path.insert(0, Block())
 sys.path.insert(0, {str(REPO)!r})
-from insconv.data.reconstruct import ReconstructionConfig
+from insconv.data.recon.tsdf import ReconstructionConfig
 from insconv.models import InsConvNet
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig

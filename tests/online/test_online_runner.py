@@ -11,9 +11,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from online.onlinekit import SCENE, write_tiny_dataset
 
+from insconv.data.datasets.ply import read_ply
+from insconv.data.datasets.scannet import read_scannet_mesh
 from insconv.data.labels import colorize, instance_colors
-from insconv.data.ply import read_ply
-from insconv.data.scannet import read_scannet_mesh
 from insconv.metrics.submission import read_instance_submission, read_semantic_submission
 from insconv.online.report import FRAME_COLUMNS, fmt
 from insconv.online.runner import SkippedFrameWarning, parse_method
@@ -277,7 +277,8 @@ def test_bad_scenes_are_skipped_and_the_batch_goes_on(tmp_path):
 
     from data.roomkit import write_tiny_scan
 
-    from insconv.data.scannet import scan_files, write_split
+    from insconv.data.datasets.scannet import scan_files
+    from insconv.data.datasets.scannet_write import write_split
     from insconv.online.runner import SkippedSceneWarning
 
     root = tmp_path / "ds"

@@ -112,7 +112,7 @@ def test_synthetic_long_is_the_main_job_for_six_times_the_steps(tmp_path):
 
 
 def test_synthetic_more_is_synthetic_long_over_five_times_the_rooms(tmp_path):
-    from insconv.data.synthetic import DEFAULT_CONFIG, SyntheticConfig
+    from insconv.data.synth.build import DEFAULT_CONFIG, SyntheticConfig
 
     long = compose_train(_base(tmp_path) + ["experiment=synthetic_long"])
     more = compose_train(_base(tmp_path) + ["experiment=synthetic_more"])

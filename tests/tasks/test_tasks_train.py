@@ -165,7 +165,7 @@ def test_default_wandb_logger_runs_offline(tiny_cache_dir, tmp_path, monkeypatch
 def test_synthetic_path_builds_the_set_and_trains(tmp_path):
     """The default data path: prepare_data builds a (tiny) synthetic set, training reads its cache."""
     tiny = ("{num_train:2,num_val:1,frames:16,width:80,height:60,use_catalog:false,"
-            "room_size:[3.0,2.6],max_objects:6,levels:[0.5,1.0]}")  # insconv.data.synthetic.tiny_config
+            "room_size:[3.0,2.6],max_objects:6,levels:[0.5,1.0]}")  # insconv.data.synth.build.tiny_config
     ov = [o for o in tiny_overrides(tmp_path, tmp_path / "syn") if not o.startswith(("data.", "data="))]
     ov += [f"data.root={tmp_path}/synthetic", f"data.synthetic={tiny}", "data.build_workers=1",
            "data.num_workers=0", "data.persistent_workers=false", "trainer.max_epochs=1", "validate_best=false"]

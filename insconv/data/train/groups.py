@@ -2,7 +2,7 @@
 
 A *group* is what the uncertainty and consistency losses need: the complete reconstruction of
 a scene and K reconstructions after a prefix of its trajectory (completeness levels drawn from
-a :class:`CompletenessSampler`). One :class:`~insconv.data.transforms.GroupTransform` is drawn
+a :class:`CompletenessSampler`). One :class:`~insconv.data.train.transforms.GroupTransform` is drawn
 per group and applied to every member, then every member is voxelized on the same grid
 (``grid = floor(p / voxel_size + 0.5)``, the convention of the reconstruction cache, where
 voxel ``g`` sits at ``g * voxel_size``), so a partial voxel and the complete voxel at the same
@@ -29,7 +29,7 @@ import torch
 from insconv.data.cache import SceneCache
 from insconv.data.labels import IGNORE_INDEX
 from insconv.data.scene import Scene
-from insconv.data.transforms import AugmentConfig, GroupTransform, sample_transform
+from insconv.data.train.transforms import AugmentConfig, GroupTransform, sample_transform
 from insconv.sparse.coords import pack_keys
 from insconv.sparse.voxelize import voxel_majority
 

@@ -3,7 +3,7 @@
 All three are read from the preprocessed scene cache (:mod:`insconv.data.cache`): one folder
 per scene with the mesh-vertex arrays and the reconstructed partial scenes per completeness
 level. ``prepare_data`` builds what is missing -- the embedded synthetic set
-(``insconv.data.synthetic.ensure_default_dataset``) or the cache of a raw ScanNet / SceneNN
+(``insconv.data.synth.build.ensure_default_dataset``) or the cache of a raw ScanNet / SceneNN
 root -- on one process. Splits are per scene: ``scannetv2_<split>.txt`` files when present,
 else a deterministic hash split of the cached scene names (``val_fraction``).
 
@@ -21,14 +21,15 @@ import numpy as np
 from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader
 
-from insconv.data import scenenn
-from insconv.data.cache import CacheParams, SceneCache, preprocess_scannet
-from insconv.data.collate import collate_groups
-from insconv.data.dataset import GroupDataset, GroupSampler
-from insconv.data.groups import CachedSource, CompletenessSampler, GroupBuilder
+from insconv.data.cache import CacheParams, SceneCache
+from insconv.data.datasets import scenenn
+from insconv.data.datasets.scannet_prepare import preprocess_scannet
 from insconv.data.labels import NUM_CLASSES
-from insconv.data.synthetic import DEFAULT_CONFIG, SyntheticConfig, ensure_default_dataset
-from insconv.data.transforms import AugmentConfig
+from insconv.data.synth.build import DEFAULT_CONFIG, SyntheticConfig, ensure_default_dataset
+from insconv.data.train.collate import collate_groups
+from insconv.data.train.dataset import GroupDataset, GroupSampler
+from insconv.data.train.groups import CachedSource, CompletenessSampler, GroupBuilder
+from insconv.data.train.transforms import AugmentConfig
 
 DATASETS = ("synthetic", "scannet", "scenenn")
 
@@ -70,7 +71,7 @@ class InsConvDataModule(LightningDataModule):
         split_dir: folder of ``scannetv2_<split>.txt`` (default ``raw_root`` or ``root``).
         train_split, val_split: split names; val_fraction: hash split when no split file.
         voxel_size, features, num_partial, completeness, augment, max_voxels, partial_source:
-            see :class:`insconv.data.groups.GroupBuilder` (dicts for the nested configs;
+            see :class:`insconv.data.train.groups.GroupBuilder` (dicts for the nested configs;
             ``augment: null`` or ``enabled: false`` turns augmentation off).
         val_levels: completeness levels of the validation partial scenes (default evenly
             spaced); val_max_voxels: crop validation groups (default: full scenes).

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
-from insconv.data.groups import Group, GroupBuilder, SceneSource
+from insconv.data.train.groups import Group, GroupBuilder, SceneSource
 
 
 class GroupDataset(Dataset):

@@ -9,6 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from insconv.data.labels import colorize, instance_colors
+from insconv.data.scene import Scene
+
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
     "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
@@ -290,3 +293,32 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     out = np.where(norm > 1e-12, n / np.maximum(norm, 1e-12), [0.0, 0.0, 1.0])
     return out.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# inspection
+# --------------------------------------------------------------------------------------------
+
+
+def scene_colors(scene: Scene, mode: str) -> np.ndarray:
+    """RGB uint8 [N,3] of a scene by `mode`: 'rgb', 'semantic' (ScanNet palette) or 'instance'."""
+    if mode == "rgb":
+        return scene.colors
+    if mode == "semantic":
+        return colorize(scene.semantic)
+    if mode == "instance":
+        return instance_colors(scene.instance)
+    raise ValueError(f"scene_colors: argument 'mode' must be 'rgb', 'semantic' or 'instance', got {mode!r}")
+
+
+def write_scene_ply(path: str | Path, scene: Scene, mode: str = "rgb") -> Path:
+    """Write a scene's points as a coloured binary PLY (x,y,z,red,green,blue[,nx,ny,nz],label,instance)."""
+    c = scene_colors(scene, mode)
+    props: dict[str, np.ndarray] = {"x": scene.coords[:, 0], "y": scene.coords[:, 1], "z": scene.coords[:, 2],
+                                    "red": c[:, 0], "green": c[:, 1], "blue": c[:, 2]}  # fmt: skip
+    if scene.normals is not None:
+        props.update(nx=scene.normals[:, 0], ny=scene.normals[:, 1], nz=scene.normals[:, 2])
+    props["label"] = scene.semantic.astype(np.int32)
+    props["instance"] = scene.instance.astype(np.int32)
+    write_ply(path, props, None, comments=[f"insconv scene {scene.name} coloured by {mode}"])
+    return Path(path)

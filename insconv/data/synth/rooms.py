@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from insconv.data.furniture import CatalogItem, FurnitureCatalog, hsv_color, jitter_colors
 from insconv.data.labels import IGNORE_INDEX, class_index
+from insconv.data.synth.furniture import CatalogItem, FurnitureCatalog, hsv_color, jitter_colors
 
 ROOM_TYPES: tuple[str, ...] = ("bedroom", "living_room", "office", "kitchen", "bathroom", "classroom")
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.data.groups import Group
+from insconv.data.train.groups import Group
 from insconv.sparse.tensor import SparseTensor
 
 

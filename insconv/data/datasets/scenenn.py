@@ -23,9 +23,10 @@ import numpy as np
 from PIL import Image
 
 from insconv.data.cache import BatchReport, CacheParams, build_scene_cache, is_fresh, run_batch
+from insconv.data.datasets.images import read_image
+from insconv.data.datasets.ply import ply_mesh, read_ply
+from insconv.data.datasets.scannet import ScanNetMesh
 from insconv.data.labels import THING_CLASSES, nyu40_to_scannet20
-from insconv.data.ply import ply_mesh, read_ply
-from insconv.data.scannet import ScanNetMesh, read_image
 from insconv.data.scene import Frame, FrameSequence, Scene, check_frame, check_intrinsic, check_pose
 
 # NYU40 class names, index = NYU40 id (0 = unannotated).

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from insconv.data.scannet import resize_image
+from insconv.data.datasets.images import resize_image
 from insconv.data.scene import Frame, FrameSequence, check_frame, check_intrinsic, check_pose
 
 SENS_VERSION = 4
