@@ -19,6 +19,7 @@ completeness:             # level distribution of the partial scenes (nearest ca
 augment:
   enabled: true
   rotate_z: 180.0
+  rotate_z_step: 0.0      # > 0: headings on multiples of it (90 + scale [1, 1]: exact on the voxel grid)
   flip_x: 0.5
   flip_y: 0.0
   scale: [0.9, 1.1]

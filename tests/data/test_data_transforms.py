@@ -87,7 +87,8 @@ def test_translation_varies_the_phase_of_coarse_levels():
 
 
 @pytest.mark.parametrize("bad", [dict(translate=-1.0), dict(scale=(0.0, 1.0)), dict(scale=(1.2, 1.1)), dict(flip_x=1.5),
-                                 dict(elastic=((0.0, 0.1),)), dict(brightness=-0.1)])
+                                 dict(elastic=((0.0, 0.1),)), dict(brightness=-0.1),
+                                 dict(rotate_z_step=-90.0)])
 def test_bad_config_raises(bad):
     with pytest.raises(ValueError, match="augment"):
         AugmentConfig(**bad)
@@ -98,3 +99,33 @@ def test_from_dict():
     assert AugmentConfig.from_dict({"enabled": False, "scale": [1, 2]}) is None
     cfg = AugmentConfig.from_dict({"scale": [0.8, 1.2], "elastic": [[0.2, 0.04]]})
     assert cfg.scale == (0.8, 1.2) and cfg.elastic == ((0.2, 0.04),)
+
+
+@pytest.mark.parametrize("translate", [0.0, 3.2])
+def test_quarter_turns_are_exact_on_the_voxel_grid(translate):
+    # voxels on a 5 cm lattice with odd and even extents (the bbox centre falls between voxels)
+    v = 0.05
+    rng = np.random.default_rng(0)
+    grid = np.unique(rng.integers([0, 0, 0], [41, 30, 20], size=(3000, 3)), axis=0)
+    pts = grid * v
+    cfg = AugmentConfig(rotate_z=180.0, rotate_z_step=90.0, flip_x=0.5, scale=(1.0, 1.0), translate=translate)
+    mirrored = set()
+    for seed in range(24):
+        t = sample_transform(cfg, np.random.default_rng(seed), pts)
+        assert set(np.unique(t.rotation)) <= {-1.0, 0.0, 1.0}
+        mirrored.add(bool(np.linalg.det(t.rotation) < 0))
+        out = np.floor(t.coords(pts).astype(np.float64) / v + 0.5).astype(np.int64)
+        # a rigid copy on the grid: voxel differences are the rotated integer differences
+        assert np.array_equal(out - out[0], (grid - grid[0]) @ np.rint(t.rotation).astype(np.int64).T)
+    assert mirrored == {False, True}
+
+
+def test_rotation_steps_draw_distinct_headings():
+    cfg = AugmentConfig(rotate_z=180.0, rotate_z_step=90.0)
+    pts = _cloud(10)
+    turns = [round(np.degrees(np.arctan2(t.rotation[1, 0], t.rotation[0, 0]))) % 360
+             for t in (sample_transform(cfg, np.random.default_rng(s), pts) for s in range(400))]
+    counts = np.bincount(np.asarray(turns) // 90, minlength=4)
+    assert counts.min() > 70  # 180 and -180 are one heading, not twice as likely
+    still = sample_transform(AugmentConfig(rotate_z=45.0, rotate_z_step=90.0), np.random.default_rng(0), pts)
+    assert np.array_equal(np.abs(still.rotation), np.abs(np.diag([1.0, 1.0, 1.0])))

@@ -21,6 +21,10 @@ class AugmentConfig:
     """Augmentation ranges (plain numbers, so a config dict maps onto it).
 
     rotate_z: max |angle| about z in degrees (180 = any heading).
+    rotate_z_step: degrees; > 0 draws the angle from the multiples of this step in
+      ``[-rotate_z, rotate_z]`` (0: any angle). With 90, ``scale (1, 1)`` and no elastic field
+      the transform is exact on the voxel grid: every voxel maps to one voxel and keeps its
+      neighbours, as in the unaugmented rooms (the rotation centre is then a point of the scene).
     flip_x, flip_y: probability of mirroring x / y.
     scale: (low, high) isotropic scale factor range.
     elastic: ((granularity m, magnitude m), ...) smooth displacement fields (SCN style);
@@ -35,6 +39,7 @@ class AugmentConfig:
     """
 
     rotate_z: float = 180.0
+    rotate_z_step: float = 0.0
     flip_x: float = 0.5
     flip_y: float = 0.0
     scale: tuple[float, float] = (0.9, 1.1)
@@ -55,7 +60,7 @@ class AugmentConfig:
         for g, m in self.elastic:
             if not float(g) > 0 or float(m) < 0:
                 raise ValueError(f"augment: field 'elastic' needs granularity > 0, magnitude >= 0, got {(g, m)}")
-        for name in ("rotate_z", "translate", "brightness", "contrast", "color_gain"):
+        for name in ("rotate_z", "rotate_z_step", "translate", "brightness", "contrast", "color_gain"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"augment: field '{name}' must be >= 0")
 
@@ -157,6 +162,31 @@ def identity_transform() -> GroupTransform:
     return GroupTransform()
 
 
+def _quarter_turns(step: float) -> bool:
+    return step > 0 and step % 90 == 0
+
+
+def _heading(cfg: AugmentConfig, rng: np.random.Generator) -> float:
+    """Rotation about z in degrees: uniform in [-rotate_z, rotate_z], or uniform over the distinct
+    headings among the step's multiples there."""
+    if cfg.rotate_z <= 0:
+        return 0.0
+    if cfg.rotate_z_step <= 0:
+        return float(rng.uniform(-cfg.rotate_z, cfg.rotate_z))
+    k = int(cfg.rotate_z // cfg.rotate_z_step)
+    headings = np.unique(np.arange(-k, k + 1) * cfg.rotate_z_step % 360.0)  # 180 = -180 once
+    return float(headings[rng.integers(len(headings))])
+
+
+def _rotation_z(degrees: float) -> np.ndarray:
+    """float [3, 3] rotation about z; exact (entries 0 / +-1) for multiples of 90 degrees."""
+    if degrees % 90 == 0:
+        c, s = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][int(degrees // 90) % 4]
+    else:
+        c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def sample_transform(
     cfg: AugmentConfig | None,
     rng: np.random.Generator,
@@ -180,9 +210,9 @@ def sample_transform(
         center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
     else:
         lo = hi = center = np.zeros(3)
-    theta = math.radians(rng.uniform(-cfg.rotate_z, cfg.rotate_z)) if cfg.rotate_z > 0 else 0.0
-    c, s = math.cos(theta), math.sin(theta)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    rot = _rotation_z(_heading(cfg, rng))
+    if _quarter_turns(cfg.rotate_z_step) and ref.shape[0]:  # centre on a scene point: grid-exact
+        center[:2] = ref[np.argmin(np.abs(ref[:, :2] - center[:2]).sum(1)), :2]
     flip = np.ones(3)
     if rng.random() < cfg.flip_x:
         flip[0] = -1.0
