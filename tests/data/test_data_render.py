@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from insconv.data.labels import IGNORE_INDEX, class_index
+from insconv.data.synth.mesh import RoomMesh
 from insconv.data.synth.render import _AMBIENT, _LIGHTS, RGBDFrame, RoomRenderer, SensorNoise
-from insconv.data.synth.rooms import RoomMesh, generate_room_with_layout
+from insconv.data.synth.rooms import generate_room_with_layout
 from insconv.data.synth.trajectory import (
     free_space,
     generate_trajectory,
@@ -239,7 +240,7 @@ def test_trajectory_is_seeded_smooth_and_inside_free_space(proc_room):
 
 
 def points_in_polygon_all(pts, poly) -> bool:
-    from insconv.data.synth.rooms import points_in_polygon
+    from insconv.data.synth.geometry import points_in_polygon
 
     return bool(points_in_polygon(pts, poly).all())
 

@@ -9,16 +9,15 @@ from data.catalogkit import write_catalog
 from insconv.data.labels import IGNORE_INDEX, SCANNET20_CLASSES, THING_CLASSES, class_index
 from insconv.data.synth import furniture as fu
 from insconv.data.synth.furniture import FurnitureCatalog
-from insconv.data.synth.rooms import (
-    ROOM_TYPES,
+from insconv.data.synth.geometry import (
     OrientedBox,
-    RoomMesh,
     box_inside_polygon,
     boxes_overlap,
-    generate_room,
-    generate_room_with_layout,
     points_in_polygon,
 )
+from insconv.data.synth.mesh import RoomMesh
+from insconv.data.synth.room_specs import ROOM_TYPES
+from insconv.data.synth.rooms import generate_room, generate_room_with_layout
 
 WALL, FLOOR = class_index("wall"), class_index("floor")
 

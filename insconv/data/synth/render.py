@@ -17,7 +17,7 @@ import numpy as np
 
 from insconv.data.labels import IGNORE_INDEX
 from insconv.data.scene import check_intrinsic, check_pose
-from insconv.data.synth.rooms import RoomMesh
+from insconv.data.synth.mesh import RoomMesh
 
 _LIGHTS = (  # (direction towards the light, weight)
     (np.array([0.35, 0.55, 1.0]) / np.linalg.norm([0.35, 0.55, 1.0]), 0.45),

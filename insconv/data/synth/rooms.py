@@ -27,115 +27,25 @@ from scipy import ndimage
 
 from insconv.data.labels import IGNORE_INDEX, class_index
 from insconv.data.synth.furniture import CatalogItem, FurnitureCatalog, hsv_color, jitter_colors
-
-ROOM_TYPES: tuple[str, ...] = ("bedroom", "living_room", "office", "kitchen", "bathroom", "classroom")
+from insconv.data.synth.geometry import (
+    OrientedBox,
+    box_inside_polygon,
+    boxes_overlap,
+    points_in_polygon,
+    rotation_2d,
+)
+from insconv.data.synth.mesh import MeshBuilder, RoomMesh, box_mesh, place_local
+from insconv.data.synth.room_specs import (
+    FLOOR_COLORS,
+    ROOM_SPECS,
+    ROOM_TYPES,
+    WALL_COLORS,
+    Role,
+    RoomSpec,
+)
 
 WALL = class_index("wall")
 FLOOR = class_index("floor")
-
-
-@dataclass
-class RoomMesh:
-    """A labelled room mesh.
-
-    vertices [V,3] float32 metres (Z up, world); faces [F,3] int64; face_colors [F,3] uint8;
-    face_semantic [F] int64 ScanNet-20 index, -100 = ignore (ceiling); face_instance [F] int64,
-    0 = stuff / none, > 0 object id; instances: object id -> ScanNet-20 class.
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    face_colors: np.ndarray
-    face_semantic: np.ndarray
-    face_instance: np.ndarray
-    instances: dict[int, int]
-    name: str
-
-
-# ----------------------------------------------------------------------------- 2D geometry
-
-
-def _rot2(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
-
-
-def _rotate(pts: np.ndarray, yaw: float) -> np.ndarray:
-    """Rotate [N,2] points by yaw (elementwise: no BLAS threads for many tiny products)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    x, y = pts[:, 0], pts[:, 1]
-    return np.stack([c * x - s * y, s * x + c * y], 1)
-
-
-@dataclass
-class OrientedBox:
-    """A footprint rectangle (centre [2], half sizes [2] along local x/y, yaw rad) over z0..z1 m."""
-
-    center: np.ndarray
-    half: np.ndarray
-    yaw: float
-    z0: float
-    z1: float
-
-    def corners(self) -> np.ndarray:
-        """[4,2] corners, counter-clockwise."""
-        hw, hd = self.half
-        loc = np.array([[-hw, -hd], [hw, -hd], [hw, hd], [-hw, hd]])
-        return loc @ _rot2(self.yaw).T + self.center
-
-    def to_local(self, pts: np.ndarray) -> np.ndarray:
-        """World xy [N,2] -> box-local xy [N,2]."""
-        return _rotate(np.asarray(pts, dtype=np.float64) - self.center, -self.yaw)
-
-
-def boxes_overlap(a: OrientedBox, b: OrientedBox, eps: float = 1e-6) -> bool:
-    """True if the boxes' height ranges overlap and their 2D footprints overlap (SAT test)."""
-    if a.z1 <= b.z0 + eps or b.z1 <= a.z0 + eps:
-        return False
-    ca, cb = a.corners(), b.corners()
-    for yaw in (a.yaw, b.yaw):
-        r = _rot2(yaw)
-        for axis in (r[:, 0], r[:, 1]):
-            pa, pb = ca @ axis, cb @ axis
-            if pa.max() <= pb.min() + eps or pb.max() <= pa.min() + eps:
-                return False
-    return True
-
-
-def points_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """bool [N]: points [N,2] strictly-ish inside the simple polygon [P,2] (even-odd rule)."""
-    pts = np.atleast_2d(pts)
-    x, y = pts[:, 0:1], pts[:, 1:2]
-    x0, y0 = poly[:, 0], poly[:, 1]
-    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
-    cond = (y0 > y) != (y1 > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xint = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
-    return (np.count_nonzero(cond & (x < xint), axis=1) % 2) == 1
-
-
-def _segments_cross(p1, p2, q1, q2) -> bool:
-    def orient(a, b, c):
-        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-
-    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
-    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
-    return (d1 * d2 < -1e-12) and (d3 * d4 < -1e-12)
-
-
-def box_inside_polygon(box: OrientedBox, poly: np.ndarray) -> bool:
-    """True if the footprint of ``box`` lies inside the polygon."""
-    c = box.corners()
-    if not points_in_polygon(c, poly).all():
-        return False
-    loc = box.to_local(poly)
-    if np.any((np.abs(loc[:, 0]) < box.half[0] - 1e-9) & (np.abs(loc[:, 1]) < box.half[1] - 1e-9)):
-        return False
-    for i in range(4):
-        for j in range(len(poly)):
-            if _segments_cross(c[i], c[(i + 1) % 4], poly[j], poly[(j + 1) % len(poly)]):
-                return False
-    return True
 
 
 # ----------------------------------------------------------------------------- layout types
@@ -199,227 +109,6 @@ class RoomLayout:
     keepouts: list[OrientedBox] = field(default_factory=list)
 
 
-# ----------------------------------------------------------------------------- mesh builder
-
-
-class _MeshBuilder:
-    def __init__(self) -> None:
-        self.v: list[np.ndarray] = []
-        self.f: list[np.ndarray] = []
-        self.c: list[np.ndarray] = []
-        self.sem: list[np.ndarray] = []
-        self.inst: list[np.ndarray] = []
-        self.nv = 0
-
-    def add(self, verts, faces, colors, label: int, instance: int) -> None:
-        verts = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
-        faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-        if len(faces) == 0:
-            return
-        colors = np.asarray(colors, dtype=np.uint8)
-        if colors.ndim == 1:
-            colors = np.broadcast_to(colors, (len(faces), 3))
-        self.v.append(verts)
-        self.f.append(faces + self.nv)
-        self.c.append(np.ascontiguousarray(colors, dtype=np.uint8))
-        self.sem.append(np.full(len(faces), label, dtype=np.int64))
-        self.inst.append(np.full(len(faces), instance, dtype=np.int64))
-        self.nv += len(verts)
-
-    def quad(self, p0, p1, p2, p3, normal, color, label: int, instance: int = 0) -> None:
-        q = np.array([p0, p1, p2, p3], dtype=np.float64)
-        faces = np.array([[0, 1, 2], [0, 2, 3]])
-        if np.dot(np.cross(q[1] - q[0], q[2] - q[0]), normal) < 0:
-            faces = faces[:, ::-1]
-        self.add(q, faces, color, label, instance)
-
-    def build(self, instances: dict[int, int], name: str) -> RoomMesh:
-        return RoomMesh(
-            vertices=np.concatenate(self.v).astype(np.float32),
-            faces=np.concatenate(self.f).astype(np.int64),
-            face_colors=np.concatenate(self.c).astype(np.uint8),
-            face_semantic=np.concatenate(self.sem),
-            face_instance=np.concatenate(self.inst),
-            instances=dict(instances),
-            name=name,
-        )
-
-
-_BOX_FACES = np.array(
-    [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-     [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]]
-)  # fmt: skip
-
-
-def _box_local(lo, hi) -> tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned box [8,3] vertices and [12,3] outward faces between corners lo and hi."""
-    (x0, y0, z0), (x1, y1, z1) = lo, hi
-    v = np.array(
-        [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
-         [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], dtype=np.float64
-    )  # fmt: skip
-    return v, _BOX_FACES.copy()
-
-
-def _place(verts_local: np.ndarray, center: np.ndarray, yaw: float, z0: float) -> np.ndarray:
-    """Local (x width, y depth, z up from 0) -> world: rotate by yaw about z, translate."""
-    out = np.empty_like(verts_local, dtype=np.float64)
-    out[:, :2] = _rotate(verts_local[:, :2], yaw) + center
-    out[:, 2] = verts_local[:, 2] + z0
-    return out
-
-
-# ----------------------------------------------------------------------------- room types
-
-
-@dataclass(frozen=True)
-class Role:
-    """A furniture rule: which catalog items, how many, and how they are placed.
-
-    place: "wall" | "corner" | "free" | "front" | "beside" | "around" | "wallmount";
-    anchor: role name for front / beside / around (one placement per anchor instance);
-    size bounds are on the catalog item (metres); z0 overrides the catalog elevation.
-    """
-
-    name: str
-    label: str
-    names: str | None = None
-    exclude: str | None = None
-    count: tuple[int, int] = (1, 1)
-    prob: float = 1.0
-    place: str = "wall"
-    anchor: str | None = None
-    max_height: float | None = None
-    min_height: float | None = None
-    max_width: float | None = None
-    min_width: float | None = None
-    gap: tuple[float, float] = (0.01, 0.04)
-    z0: tuple[float, float] | None = None
-    centered: bool = False  # wall placement: prefer the middle of the wall
-
-
-@dataclass(frozen=True)
-class RoomSpec:
-    """Size ranges (m), plan shape odds, openings and furniture roles of one room type."""
-
-    width: tuple[float, float]
-    depth: tuple[float, float]
-    height: tuple[float, float]
-    l_shape_prob: float
-    windows: tuple[int, int]
-    doors: tuple[int, int]
-    roles: tuple[Role, ...]
-    pictures: tuple[int, int] = (0, 2)
-    curtain_prob: float = 0.5
-    floor: str = "wood"  # wood | tiles | carpet
-    double_door_prob: float = 0.0
-
-
-_CHAIRS = "*chair|chair with cushion|class seat"
-_NOT_DESK_CHAIR = "*armchair|baby high chair|bar chair|child chair|children chair|ryokan chair"
-_DINING_TABLE = "table|*table|table with tablecloth|oak table|round table"
-
-ROOM_SPECS: dict[str, RoomSpec] = {
-    "bedroom": RoomSpec(
-        width=(3.0, 4.8), depth=(3.0, 5.0), height=(2.45, 2.8), l_shape_prob=0.25,
-        windows=(1, 2), doors=(1, 1), pictures=(1, 3), curtain_prob=0.7, floor="wood",
-        roles=(
-            Role("bed", "bed", exclude="crib|baby bed|bunk bed|mezzanine bed|hospital bed", place="wall",
-                 centered=True),
-            Role("nightstand", "cabinet", names="bedside table", count=(1, 2), prob=0.85,
-                 place="beside", anchor="bed"),
-            Role("wardrobe", "cabinet", names="wardrobe|cupboard|chest|dresser with drawers|drawers cabinet",
-                 count=(1, 2), prob=0.9, place="wall"),
-            Role("desk", "desk", prob=0.45, max_width=1.7),
-            Role("desk_chair", "chair", names=_CHAIRS, exclude=_NOT_DESK_CHAIR, place="front",
-                 anchor="desk", gap=(0.05, 0.25)),
-            Role("bookshelf", "bookshelf", prob=0.4),
-            Role("armchair", "chair", names="*armchair", prob=0.3, place="free"),
-            Role("misc", "otherfurniture", names="radiator|puff|clothes rack|changing table", prob=0.3),
-        ),
-    ),
-    "living_room": RoomSpec(
-        width=(4.0, 7.0), depth=(3.6, 6.0), height=(2.5, 3.0), l_shape_prob=0.4,
-        windows=(1, 3), doors=(1, 2), pictures=(1, 4), curtain_prob=0.8, floor="wood",
-        double_door_prob=0.3,
-        roles=(
-            Role("sofa", "sofa", count=(1, 2), place="wall"),
-            Role("coffee_table", "table", max_height=0.56, place="front", anchor="sofa",
-                 gap=(0.35, 0.6), count=(1, 1)),
-            Role("armchair", "chair", names="*armchair", count=(0, 2), prob=0.7, place="around",
-                 anchor="coffee_table", gap=(0.3, 0.6)),
-            Role("tv_cabinet", "cabinet", names="television cabinet|tv stand|dresser with drawers", prob=0.7),
-            Role("bookshelf", "bookshelf", count=(1, 2), prob=0.7),
-            Role("dining_table", "table", names=_DINING_TABLE, min_height=0.65, max_height=0.8,
-                 max_width=2.0, prob=0.4, place="free"),
-            Role("dining_chair", "chair", names=_CHAIRS, exclude=_NOT_DESK_CHAIR, count=(2, 4),
-                 place="around", anchor="dining_table", gap=(0.02, 0.15)),
-            Role("misc", "otherfurniture",
-                 names="upright piano|grand piano|fireplace|radiator|puff|armchair ottoman|aquarium|bench",
-                 count=(0, 2)),
-        ),
-    ),
-    "office": RoomSpec(
-        width=(3.0, 6.0), depth=(3.0, 5.5), height=(2.5, 3.0), l_shape_prob=0.25,
-        windows=(1, 3), doors=(1, 1), pictures=(0, 3), curtain_prob=0.4, floor="carpet",
-        roles=(
-            Role("desk", "desk", count=(1, 3), max_width=2.0),
-            Role("desk_chair", "chair", names=_CHAIRS, exclude=_NOT_DESK_CHAIR, place="front",
-                 anchor="desk", gap=(0.05, 0.3)),
-            Role("bookshelf", "bookshelf", count=(1, 2)),
-            Role("cabinet", "cabinet", names="filing cabinet|drawers cabinet|chest|cupboard", count=(0, 2)),
-            Role("meeting_table", "table", names=_DINING_TABLE + "|wooden*table|technical table",
-                 min_height=0.65, max_height=0.85, prob=0.35, place="free"),
-            Role("meeting_chair", "chair", names=_CHAIRS, exclude=_NOT_DESK_CHAIR, count=(2, 4),
-                 place="around", anchor="meeting_table", gap=(0.02, 0.15)),
-            Role("misc", "otherfurniture", names="dustbin|safe|water cooler|radiator|recycling bin",
-                 count=(0, 2)),
-        ),
-    ),
-    "kitchen": RoomSpec(
-        width=(2.8, 4.8), depth=(2.8, 4.6), height=(2.4, 2.8), l_shape_prob=0.3,
-        windows=(1, 2), doors=(1, 1), pictures=(0, 2), curtain_prob=0.4, floor="tiles",
-        roles=(
-            Role("kitchen_table", "table", names=_DINING_TABLE, min_height=0.65, max_height=0.8,
-                 max_width=1.6, prob=0.6, place="free"),
-            Role("kitchen_chair", "chair", names=_CHAIRS + "|stool", exclude=_NOT_DESK_CHAIR,
-                 count=(2, 4), place="around", anchor="kitchen_table", gap=(0.02, 0.15)),
-            Role("island", "counter", prob=0.25, place="free"),
-            Role("misc", "otherfurniture", names="bullet trash can|radiator|washing machine", prob=0.4),
-        ),
-    ),
-    "bathroom": RoomSpec(
-        width=(2.0, 3.4), depth=(2.1, 3.6), height=(2.3, 2.7), l_shape_prob=0.15,
-        windows=(0, 1), doors=(1, 1), pictures=(0, 1), curtain_prob=0.3, floor="tiles",
-        roles=(
-            Role("bathtub", "bathtub", prob=0.75, place="corner", max_width=1.9),
-            Role("toilet", "toilet", names="toilets unit|bidet", place="wall"),
-            Role("sink", "sink", names="washbasin|basin|small lavatory|vanity|double vanity",
-                 count=(1, 2), place="wall"),
-            Role("cabinet", "cabinet", names="drawers cabinet|chest|cupboard|small lower cabinet", prob=0.3),
-            Role("misc", "otherfurniture", names="radiator|washing machine|clothes washing machine", prob=0.4),
-        ),
-    ),
-    "classroom": RoomSpec(
-        width=(6.0, 9.0), depth=(5.5, 8.0), height=(2.8, 3.3), l_shape_prob=0.1,
-        windows=(2, 4), doors=(1, 2), pictures=(2, 5), curtain_prob=0.5, floor="tiles",
-        roles=(
-            Role("bookshelf", "bookshelf", count=(1, 3)),
-            Role("cabinet", "cabinet", names="filing cabinet|drawers cabinet|cupboard|chest", count=(0, 2)),
-            Role("misc", "otherfurniture", names="radiator|dustbin|recycling bin|locked locker", count=(0, 3)),
-        ),
-    ),
-}
-
-_WALL_COLORS = [(0.10, 0.06, 0.93), (0.12, 0.12, 0.90), (0.58, 0.05, 0.90), (0.30, 0.08, 0.88),
-                (0.08, 0.18, 0.92), (0.0, 0.0, 0.95), (0.55, 0.10, 0.82)]  # fmt: skip
-_FLOOR_COLORS = {
-    "wood": [(0.08, 0.45, 0.62), (0.07, 0.55, 0.45), (0.09, 0.35, 0.75), (0.06, 0.5, 0.35)],
-    "tiles": [(0.0, 0.0, 0.85), (0.08, 0.10, 0.75), (0.55, 0.08, 0.6), (0.1, 0.2, 0.55)],
-    "carpet": [(0.6, 0.15, 0.45), (0.0, 0.0, 0.5), (0.05, 0.25, 0.5), (0.35, 0.2, 0.4)],
-}
-
-
 # ----------------------------------------------------------------------------- plan
 
 
@@ -476,7 +165,7 @@ class _Generator:
         self.thickness = float(self.rng.uniform(0.1, 0.2))
         poly, rects, walls = _make_plan(spec, self.rng, shape, size)
         self.layout = RoomLayout(room_type, poly, rects, self.height, self.thickness, walls)
-        self.mb = _MeshBuilder()
+        self.mb = MeshBuilder()
         self.instances: dict[int, int] = {}
         self.by_role: dict[str, list[PlacedObject]] = {}
         self._walk_init()
@@ -567,7 +256,7 @@ class _Generator:
         if jitter > 0:
             colors = jitter_colors(colors, self.rng, hue=0.04 * jitter, sat=(1 - 0.2 * jitter, 1 + 0.2 * jitter),
                                    val=(1 - 0.2 * jitter, 1 + 0.15 * jitter))
-        self.mb.add(_place(v, box.center, box.yaw, box.z0), m.faces, colors, lab, obj.instance_id)
+        self.mb.add(place_local(v, box.center, box.yaw, box.z0), m.faces, colors, lab, obj.instance_id)
         return obj
 
     def _candidates(self, role: Role) -> list[CatalogItem]:
@@ -598,7 +287,7 @@ class _Generator:
     # -- structure -----------------------------------------------------------------------
     def build_shell(self) -> None:
         rng, spec, H = self.rng, self.spec, self.height
-        wall_rgb = hsv_color(*_WALL_COLORS[int(rng.integers(len(_WALL_COLORS)))])
+        wall_rgb = hsv_color(*WALL_COLORS[int(rng.integers(len(WALL_COLORS)))])
         wall_rgb = tuple(int(np.clip(c * rng.uniform(0.95, 1.03), 0, 255)) for c in wall_rgb)
         self.wall_rgb = np.array(wall_rgb, dtype=np.uint8)
         self._floor(spec.floor)
@@ -611,7 +300,7 @@ class _Generator:
 
     def _floor(self, kind: str) -> None:
         rng = self.rng
-        base = _FLOOR_COLORS[kind][int(rng.integers(len(_FLOOR_COLORS[kind])))]
+        base = FLOOR_COLORS[kind][int(rng.integers(len(FLOOR_COLORS[kind])))]
         h, s, v = base[0] + rng.uniform(-0.02, 0.02), base[1] * rng.uniform(0.8, 1.2), base[2] * rng.uniform(0.85, 1.1)
         if kind == "wood":
             tw, td = rng.uniform(0.12, 0.22), rng.uniform(0.9, 1.5)
@@ -732,18 +421,18 @@ class _Generator:
         parts = []
         if op.kind == "door":
             leaf = hsv_color(self.rng.uniform(0.05, 0.12), self.rng.uniform(0.1, 0.6), self.rng.uniform(0.4, 0.95))
-            parts.append((_box_local((-w / 2 + 0.01, -0.02, 0.0), (w / 2 - 0.01, 0.02, h - 0.01)), leaf))
-            parts.append((_box_local((w / 2 - 0.12, -0.05, 0.95), (w / 2 - 0.06, -0.02, 1.0)), (180, 180, 185)))
+            parts.append((box_mesh((-w / 2 + 0.01, -0.02, 0.0), (w / 2 - 0.01, 0.02, h - 0.01)), leaf))
+            parts.append((box_mesh((w / 2 - 0.12, -0.05, 0.95), (w / 2 - 0.06, -0.02, 1.0)), (180, 180, 185)))
         else:
             frame = hsv_color(0.1, 0.05, self.rng.uniform(0.8, 0.98))
             f = 0.05
             for lo, hi in (((-w / 2, -0.03, 0), (w / 2, 0.03, f)), ((-w / 2, -0.03, h - f), (w / 2, 0.03, h)),
                            ((-w / 2, -0.03, 0), (-w / 2 + f, 0.03, h)), ((w / 2 - f, -0.03, 0), (w / 2, 0.03, h)),
                            ((-f / 2, -0.03, f), (f / 2, 0.03, h - f))):
-                parts.append((_box_local(lo, hi), frame))
-            parts.append((_box_local((-w / 2 + f, -0.005, f), (w / 2 - f, 0.005, h - f)), (170, 190, 200)))
+                parts.append((box_mesh(lo, hi), frame))
+            parts.append((box_mesh((-w / 2 + f, -0.005, f), (w / 2 - f, 0.005, h - f)), (170, 190, 200)))
         for (v, fc), col in parts:
-            self.mb.add(_place(v, box.center, box.yaw, box.z0), fc, col, label, obj.instance_id)
+            self.mb.add(place_local(v, box.center, box.yaw, box.z0), fc, col, label, obj.instance_id)
         return True
 
     def _curtains(self, op: Opening, wall: Wall) -> None:
@@ -762,7 +451,7 @@ class _Generator:
                 continue
             obj = self._register(class_index("curtain"), "procedural:curtain", box, "curtain")
             v, f = _pleated_panel(cw, 0.035, z1 - z0, n_pleats=int(rng.integers(4, 9)))
-            self.mb.add(_place(v, box.center, box.yaw, z0), f, jitter_colors(np.array([col], np.uint8), rng)[0],
+            self.mb.add(place_local(v, box.center, box.yaw, z0), f, jitter_colors(np.array([col], np.uint8), rng)[0],
                         obj.label, obj.instance_id)
 
     def _walls(self) -> None:
@@ -905,7 +594,7 @@ class _Generator:
         rng = self.rng
         w, d, h = size
         ab = a.box
-        r = _rot2(ab.yaw)
+        r = rotation_2d(ab.yaw)
         ahw, ahd = ab.half
         gap = rng.uniform(*role.gap)
         z0 = 0.0
@@ -1016,8 +705,8 @@ class _Generator:
         if not self._fits(box):
             return
         obj = self._register(class_index("counter"), "procedural:counter", box, "counter_top")
-        v, f = _box_local((-(s1 - s0) / 2, -depth / 2, 0), ((s1 - s0) / 2, depth / 2, th - 1e-4))
-        self.mb.add(_place(v, box.center, box.yaw, box.z0), f, _top_color(col, self.rng), obj.label, obj.instance_id)
+        v, f = box_mesh((-(s1 - s0) / 2, -depth / 2, 0), ((s1 - s0) / 2, depth / 2, th - 1e-4))
+        self.mb.add(place_local(v, box.center, box.yaw, box.z0), f, _top_color(col, self.rng), obj.label, obj.instance_id)
 
     def classroom_rows(self) -> None:
         rng = self.rng
@@ -1071,7 +760,7 @@ class _Generator:
             if rng.random() > 0.7:
                 continue
             b = tub.box
-            r = _rot2(b.yaw)
+            r = rotation_2d(b.yaw)
             cw = 2 * b.half[0] * rng.uniform(0.35, 0.8)
             side = 1.0 if rng.random() < 0.5 else -1.0
             c = b.center + r @ np.array([side * (b.half[0] - cw / 2), -b.half[1] + 0.04])
@@ -1085,7 +774,7 @@ class _Generator:
             obj = self._register(class_index("shower curtain"), "procedural:shower_curtain", box, "shower_curtain")
             v, f = _pleated_panel(cw, 0.03, z1 - z0, n_pleats=int(rng.integers(5, 10)))
             col = hsv_color(rng.uniform(0, 1), rng.uniform(0.0, 0.5), rng.uniform(0.6, 0.98))
-            self.mb.add(_place(v, box.center, box.yaw, z0), f, col, obj.label, obj.instance_id)
+            self.mb.add(place_local(v, box.center, box.yaw, z0), f, col, obj.label, obj.instance_id)
 
     def pictures(self) -> None:
         rng = self.rng
@@ -1113,20 +802,20 @@ class _Generator:
         obj = self._register(class_index("picture"), "procedural:picture", box, "picture")
         fr = rng.uniform(0.015, 0.05)
         frame_col = hsv_color(rng.uniform(0.05, 0.12), rng.uniform(0.0, 0.7), rng.uniform(0.1, 0.95))
-        v, f = _box_local((-w / 2, -d / 2 + 0.004, 0), (w / 2, d / 2, h))
-        self.mb.add(_place(v, box.center, box.yaw, box.z0), f, frame_col, obj.label, obj.instance_id)
+        v, f = box_mesh((-w / 2, -d / 2 + 0.004, 0), (w / 2, d / 2, h))
+        self.mb.add(place_local(v, box.center, box.yaw, box.z0), f, frame_col, obj.label, obj.instance_id)
         # canvas: a few coloured patches just in front of the frame's back
         nx, nz = int(rng.integers(1, 5)), int(rng.integers(1, 4))
         xs = np.linspace(-w / 2 + fr, w / 2 - fr, nx + 1)
         zs = np.linspace(fr, h - fr, nz + 1)
         hue = rng.uniform(0, 1)
         y = -d / 2 + 0.002
-        r = _rot2(box.yaw)
+        r = rotation_2d(box.yaw)
         for i in range(nx):
             for j in range(nz):
                 col = hsv_color(hue + rng.normal(0, 0.15), rng.uniform(0.2, 0.9), rng.uniform(0.3, 1.0))
                 q = np.array([[xs[i], y, zs[j]], [xs[i + 1], y, zs[j]], [xs[i + 1], y, zs[j + 1]], [xs[i], y, zs[j + 1]]])
-                qw = _place(q, box.center, box.yaw, box.z0)
+                qw = place_local(q, box.center, box.yaw, box.z0)
                 nrm = np.append(r @ np.array([0.0, -1.0]), 0.0)
                 self.mb.quad(*qw, nrm, col, obj.label, obj.instance_id)
 

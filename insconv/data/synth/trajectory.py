@@ -22,7 +22,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from insconv.data.labels import class_index
-from insconv.data.synth.rooms import RoomMesh
+from insconv.data.synth.mesh import RoomMesh
 
 SCANNET_FX = 577.870605
 SCANNET_FY = 577.870605
