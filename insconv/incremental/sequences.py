@@ -26,8 +26,9 @@ from insconv.sparse.coords import pack_keys, unpack_keys
 
 
 @dataclass
-class Frame:
-    """coords int32 ``[K, 4]``; feats ``[K, C]`` (new full features); num_new: new voxels."""
+class FrameInput:
+    """The network input of one frame: coords int32 ``[K, 4]`` of its new and changed voxels,
+    their new full features ``[K, C]``, and how many of them are new (``num_new``)."""
 
     coords: Tensor
     feats: Tensor
@@ -37,7 +38,7 @@ class Frame:
 @dataclass
 class Sequence:
     name: str
-    frames: list[Frame]
+    frames: list[FrameInput]
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -113,7 +114,7 @@ def room_scene(voxel_size: float = 0.05, seed: int = 0, size: tuple[float, float
     return RoomScene(coords, colour, normal[first], centre, voxel_size)
 
 
-def scene_features(colour: Tensor, normal: Tensor, centre: Tensor, channels: int) -> Tensor:
+def room_features(colour: Tensor, normal: Tensor, centre: Tensor, channels: int) -> Tensor:
     """Network input ``[N, channels]``: colour in [-1, 1], then normal, height, ones."""
     cols = [colour * 2 - 1, normal, centre[:, 2:3] / 3.0]
     feats = torch.cat(cols, dim=1)
@@ -156,9 +157,9 @@ def room_sequence(voxel_size: float = 0.05, num_frames: int = 20, seed: int = 0,
         changed = (c == 0) | ((est[idx] - prev).abs().max(dim=1).values > threshold)
         return idx[changed], c[changed] == 0
 
-    def frame(idx: Tensor, new: Tensor) -> Frame:
-        feats = scene_features(est[idx], sc.normal[idx], sc.centre[idx], channels)
-        return Frame(sc.coords[idx].clone(), feats, int(new.sum()))
+    def frame(idx: Tensor, new: Tensor) -> FrameInput:
+        feats = room_features(est[idx], sc.normal[idx], sc.centre[idx], channels)
+        return FrameInput(sc.coords[idx].clone(), feats, int(new.sum()))
 
     steps = max(1, int(round(start_span_deg / yaw_step_deg)))
     for i in range(steps + 1):
@@ -217,7 +218,7 @@ def growth_sequence(coords: Tensor, feats: Tensor, num_frames: int = 20, seed: i
     coords, cur = coords[order], feats[order].clone()
     n0 = min(n, max(1, int(initial * n)))
     bounds = torch.linspace(n0, n, num_frames).round().to(torch.int64).tolist()
-    frames = [Frame(coords[:n0].clone(), cur[:n0].clone(), n0)]
+    frames = [FrameInput(coords[:n0].clone(), cur[:n0].clone(), n0)]
     pos = coords[:, 1:].to(torch.float32)
     for t in range(1, num_frames):
         lo, hi = bounds[t - 1], bounds[t]
@@ -230,7 +231,7 @@ def growth_sequence(coords: Tensor, feats: Tensor, num_frames: int = 20, seed: i
             changed = ((pos[:lo] - centre).norm(dim=1) <= patch_radius).nonzero(as_tuple=True)[0]
             cur[changed] += change_scale * torch.randn(cur.shape[1], generator=g, dtype=cur.dtype)
         idx = torch.cat([torch.arange(lo, hi), changed])
-        frames.append(Frame(coords[idx].clone(), cur[idx].clone(), hi - lo))
+        frames.append(FrameInput(coords[idx].clone(), cur[idx].clone(), hi - lo))
     return Sequence(name, frames)
 
 
@@ -241,7 +242,7 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
     """A synthetic furnished room (:mod:`insconv.data.synth.rooms`) scanned along a handheld
     trajectory, rendered and integrated by the TSDF reconstructor of :mod:`insconv.data`:
     each frame's change set (new surface voxels + voxels whose colour / tsdf changed) becomes
-    a :class:`Frame` with the online input features ``features`` (``color``, ``tsdf``).
+    a :class:`FrameInput` with the online input features ``features`` (``color``, ``tsdf``).
 
     The trajectory has ``(num_frames + start_frames - 1) * frame_step`` poses; every
     ``frame_step`` integrations close a frame (their change sets merged, latest features
@@ -261,7 +262,7 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
     traj = generate_trajectory(room, total, room_seed, width, height)
     renderer = RoomRenderer(room, traj.intrinsic, traj.width, traj.height)
     rec = TSDFReconstructor(ReconstructionConfig(voxel_size=voxel_size))
-    frames: list[Frame] = []
+    frames: list[FrameInput] = []
     pending: list = []
 
     def close() -> None:
@@ -278,7 +279,7 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
         np.logical_or.at(is_new, inverse, new)
         coords = torch.cat([torch.zeros(last.shape[0], 1, dtype=torch.int32),
                             torch.from_numpy(grid[last].astype(np.int32))], dim=1)
-        frames.append(Frame(coords, change_set_features(features, col[last], tsdf[last]), int(is_new.sum())))
+        frames.append(FrameInput(coords, change_set_features(features, col[last], tsdf[last]), int(is_new.sum())))
         pending.clear()
 
     first = start_frames * frame_step
@@ -291,5 +292,5 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
             if pending:
                 close()
             else:
-                frames.append(Frame(torch.zeros(0, 4, dtype=torch.int32), torch.zeros(0, change_set_channels(features)), 0))
+                frames.append(FrameInput(torch.zeros(0, 4, dtype=torch.int32), torch.zeros(0, change_set_channels(features)), 0))
     return Sequence(f"reconstructed({room.name},vs={voxel_size})", frames)

@@ -44,9 +44,9 @@ from insconv.incremental.sequences import (
     Sequence,
     growth_sequence,
     reconstructed_sequence,
+    room_features,
     room_scene,
     room_sequence,
-    scene_features,
 )
 from insconv.incremental.validate import calibrate, full_forward, run_sequence, summarise
 from insconv.models.segmentation import NET_CONFIG_KEYS, InsConvNet
@@ -173,7 +173,7 @@ def make_sequences(spec: dict, in_channels: int) -> list[Sequence]:
                                      yaw_step_deg=float(spec.get("yaw_step_deg", 5.0))))
         elif source == "growth":
             sc = room_scene(vs, s)
-            feats = scene_features(sc.colour, sc.normal, sc.centre, in_channels)
+            feats = room_features(sc.colour, sc.normal, sc.centre, in_channels)
             out.append(growth_sequence(sc.coords, feats, frames, seed=s, name=f"growth(room {s})"))
         else:
             out.append(reconstructed_sequence(vs, frames, room_seed=s, room_type=spec.get("room_type", "living_room"),
