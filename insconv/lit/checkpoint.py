@@ -1,42 +1,111 @@
-"""Read a training checkpoint without Lightning or Hydra: the network and its plain hparams.
+"""Read a trained network without Lightning or Hydra.
 
-A checkpoint of :class:`insconv.lit.module.InsConvLitModule` stores the network weights under
-``state_dict["net.*"]`` and the constructor arguments (plain numbers, strings, lists, dicts)
-under ``hyper_parameters``, so ``torch.load(weights_only=True)`` suffices.
+Three kinds of file, all read with ``weights_only=True``: a training checkpoint of
+:class:`insconv.lit.module.InsConvLitModule` (weights under ``state_dict["net.*"]``, the
+constructor arguments, plain numbers, strings, lists and dicts, under ``hyper_parameters``), a
+``torch.save``-d state dict of tensors, or a ``.safetensors`` state dict. The network's
+arguments come from, by precedence: an explicit model config, the checkpoint's
+``hyper_parameters``, the names and shapes of the state dict.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors.torch import load_file
 
+from insconv.incremental.artifact import ArtifactError, check_model_config, check_state_dict
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
 
+MODEL_TARGETS = ("insconv.models.InsConvNet", "insconv.models.segmentation.InsConvNet",
+                 "insconv.lit.module.InsConvLitModule", "insconv.lit.InsConvLitModule")
+"""The ``_target_`` values a model config may carry."""
 
-def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """The checkpoint dict, loaded with ``weights_only=True`` (ValueError when unreadable)."""
+
+class CheckpointError(ValueError):
+    """A file that holds no readable InsConvNet (the message names the file and the cause)."""
+
+
+def infer_model_config(state: dict[str, torch.Tensor]) -> dict[str, int] | None:
+    """InsConvNet arguments from the keys and shapes of its state dict (None if not one)."""
+    try:
+        stem = state["backbone.stem.weight"]
+        sem = state["heads.semantic.weight"]
+        emb = state["heads.embedding.weight"]
+    except KeyError:
+        return None
+    levels = 0
+    prefix = "backbone.body"
+    while any(k.startswith(prefix + ".pre_blocks.") for k in state):
+        levels += 1
+        prefix += ".inner"
+    reps = len({m.group(1) for k in state if (m := re.match(r"backbone\.body\.pre_blocks\.(\d+)\.", k))})
+    if stem.dim() != 3 or levels < 1 or reps < 1:
+        return None
+    return {"in_channels": int(stem.shape[1]), "m": int(stem.shape[2]), "levels": levels, "reps": reps,
+            "num_classes": int(sem.shape[0]), "embed_dim": int(emb.shape[0])}
+
+
+def _config_from(spec: Any, what: str) -> dict[str, Any]:
+    if spec is None:
+        return {}
+    if not isinstance(spec, dict):
+        raise CheckpointError(f"{what}: expected a mapping, got {type(spec).__name__}")
+    target = spec.get("_target_")
+    if target is not None and target not in MODEL_TARGETS:
+        raise CheckpointError(f"{what}: _target_ {target!r} is not an InsConvNet (or its LightningModule)")
+    return {k: spec[k] for k in NET_CONFIG_KEYS if k in spec and spec[k] is not None}
+
+
+def _read_state(p: Path, net_prefix: str, map_location: str | torch.device) -> tuple[dict, dict, str]:
+    """(state dict, hyper_parameters, kind) of a file."""
+    if p.suffix == ".safetensors":
+        try:
+            return load_file(str(p), device=str(map_location)), {}, "safetensors state dict"
+        except Exception as e:  # noqa: BLE001 - re-raised with the file name
+            raise CheckpointError(f"{p}: cannot read safetensors ({e})") from e
+    try:
+        obj = torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - re-raised with the file name
+        raise CheckpointError(f"{p}: cannot load with weights_only=True ({e})") from e
+    if isinstance(obj, dict) and "state_dict" in obj:
+        full = obj["state_dict"]
+        state = {k[len(net_prefix):]: v for k, v in full.items() if k.startswith(net_prefix)}
+        if not state:
+            raise CheckpointError(f"{p}: no parameters under {net_prefix!r} (keys look like {list(full)[:3]}); "
+                                  "is it a checkpoint of another model?")
+        return state, dict(obj.get("hyper_parameters") or {}), "lightning checkpoint"
+    if isinstance(obj, dict) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+        return obj, {}, "state dict"
+    raise CheckpointError(f"{p}: neither a Lightning checkpoint nor a state dict of tensors")
+
+
+def read_network(
+    path: str | Path,
+    model_cfg: dict | None = None,
+    net_prefix: str = "net.",
+    map_location: str | torch.device = "cpu",
+) -> tuple[InsConvNet, dict[str, Any]]:
+    """The network of a file (eval mode) and its record: ``checkpoint`` (resolved path), ``kind``,
+    ``config`` (the InsConvNet arguments used) and ``hyper_parameters`` (the checkpoint's, ``{}``
+    for a state dict). Raises :class:`CheckpointError`."""
     p = Path(path)
     if not p.is_file():
-        raise ValueError(f"{p}: checkpoint file not found")
+        raise CheckpointError(f"{p}: checkpoint file not found")
+    state, hparams, kind = _read_state(p, net_prefix, map_location)
+    inferred = infer_model_config(state)
+    if inferred is None:
+        raise CheckpointError(f"{p}: not an InsConvNet state dict (no backbone.stem / heads weights); "
+                              "is it a checkpoint of another model?")
+    cfg = {**inferred, **_config_from(hparams, f"{p}: hyper_parameters"), **_config_from(model_cfg, "model")}
     try:
-        ckpt = torch.load(p, map_location=map_location, weights_only=True)
-    except Exception as e:  # noqa: BLE001 - re-raised with the file name
-        raise ValueError(f"{p}: cannot load checkpoint with weights_only=True ({e})") from e
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
-        raise ValueError(f"{p}: not an insconv training checkpoint (missing state_dict / hyper_parameters)")
-    return ckpt
-
-
-def load_network(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[InsConvNet, dict[str, Any]]:
-    """The trained :class:`InsConvNet` (eval mode) and the checkpoint's hyper-parameters."""
-    ckpt = read_checkpoint(path, map_location)
-    hp = dict(ckpt["hyper_parameters"])
-    missing = [k for k in NET_CONFIG_KEYS if k not in hp]
-    if missing:
-        raise ValueError(f"{path}: hyper_parameters lack {missing}")
-    net = InsConvNet(**{k: int(hp[k]) for k in NET_CONFIG_KEYS})
-    state = {k[len("net."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
+        cfg = check_model_config({k: int(v) for k, v in cfg.items()}, "model")
+        net = InsConvNet(**cfg)
+        check_state_dict(net, state, str(p))
+    except (ArtifactError, ValueError) as e:
+        raise CheckpointError(f"{e}; is it a checkpoint of another model?") from e
     net.load_state_dict(state)
-    return net.eval(), hp
+    return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg, "hyper_parameters": hparams}

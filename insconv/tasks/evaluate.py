@@ -25,7 +25,7 @@ from omegaconf import DictConfig
 from insconv.data.labels import SCANNET20_CLASSES, THING_CLASSES
 from insconv.data.train.groups import CachedSource, GroupBuilder, Member
 from insconv.json_io import write_json
-from insconv.lit.checkpoint import load_network
+from insconv.lit.checkpoint import read_network
 from insconv.losses import InsConvLoss, uncertainty_targets
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
 from insconv.metrics.calibration import UncertaintyCalibration, plot_reliability
@@ -149,11 +149,12 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
     device = torch_device(cfg.get("device"))
-    net, hp = load_network(cfg.ckpt_path, map_location="cpu")
+    net, record = read_network(cfg.ckpt_path)
     net = net.to(device)
+    net_cfg, hp = record["config"], record["hyper_parameters"]
     dm = instantiate(cfg.data)
-    if dm.in_channels != int(hp["in_channels"]):
-        raise ValueError(f"data.features give {dm.in_channels} channels but the checkpoint expects {hp['in_channels']}")
+    if dm.in_channels != net_cfg["in_channels"]:
+        raise ValueError(f"data.features give {dm.in_channels} channels but the checkpoint expects {net_cfg['in_channels']}")
     dm.prepare_data()
     train_names, val_names = dm.split_names()
     if cfg.split not in ("train", "val"):
@@ -165,7 +166,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         raise ValueError(f"split {cfg.split!r} has no cached scenes in {dm.cache_dir}")
     builder: GroupBuilder = dm.val_builder
     clusterer = instantiate(cfg.clustering)
-    num_classes = int(hp["num_classes"])
+    num_classes = net_cfg["num_classes"]
     class_names = list(hp.get("class_names") or SCANNET20_CLASSES[:num_classes])
     levels = sorted({float(v) for v in (cfg.get("levels") or [])} - {1.0})
     threshold = float((hp.get("loss") or {}).get("uncertainty_threshold", InsConvLoss().uncertainty_threshold))

@@ -3,10 +3,9 @@
 ``export(cfg)`` (behind ``python -m export`` / ``python export/export.py``, config
 ``conf/export.yaml``):
 
-1. reads the network: a Lightning checkpoint of :class:`insconv.lit.module.InsConvLitModule`
-   (``state_dict["net.*"]`` + ``hyper_parameters``, loaded with ``weights_only=True``) or a
-   plain state dict (``.pt`` / ``.pth`` / ``.safetensors``) with an optional model config;
-   the config may also be inferred from the state dict's keys and shapes;
+1. reads the network with :func:`insconv.lit.checkpoint.read_network`: a Lightning
+   checkpoint or a plain state dict (``.pt`` / ``.pth`` / ``.safetensors``) with an optional
+   model config, else the config its hyper-parameters or its keys and shapes give;
 2. fits neighbour-propagation weights per SSC layer on calibration sequences
    (:func:`insconv.incremental.validate.calibrate`);
 3. validates ``exact``, ``ins`` and ``ins_np`` against a full forward on every frame of the
@@ -20,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import os
-import re
 import shutil
 import tempfile
 import time
@@ -29,13 +27,9 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from safetensors.torch import load_file
 
 from insconv.incremental.artifact import (
     DTYPES,
-    ArtifactError,
-    check_model_config,
-    check_state_dict,
     load,
     write_artifact,
 )
@@ -49,101 +43,16 @@ from insconv.incremental.sequences import (
     room_sequence,
 )
 from insconv.incremental.validate import calibrate, full_forward, run_sequence, summarise
-from insconv.models.segmentation import NET_CONFIG_KEYS, InsConvNet
+from insconv.lit.checkpoint import CheckpointError, read_network
+from insconv.models.segmentation import InsConvNet
 from insconv.tasks._hydra import torch_device
 
 log = logging.getLogger(__name__)
 SOURCES = ("room", "reconstructed", "growth")
-_MODEL_TARGETS = ("insconv.models.InsConvNet", "insconv.models.segmentation.InsConvNet",
-                  "insconv.lit.module.InsConvLitModule", "insconv.lit.InsConvLitModule")
 
 
 class ExportError(RuntimeError):
     """The export cannot produce a valid artifact (bad input or failed validation)."""
-
-
-# -- reading the network ----------------------------------------------------------------------
-def infer_model_config(state: dict[str, torch.Tensor]) -> dict[str, int] | None:
-    """InsConvNet arguments from the keys and shapes of its state dict (None if not one)."""
-    try:
-        stem = state["backbone.stem.weight"]
-        sem = state["heads.semantic.weight"]
-        emb = state["heads.embedding.weight"]
-    except KeyError:
-        return None
-    levels = 0
-    prefix = "backbone.body"
-    while any(k.startswith(prefix + ".pre_blocks.") for k in state):
-        levels += 1
-        prefix += ".inner"
-    reps = len({m.group(1) for k in state if (m := re.match(r"backbone\.body\.pre_blocks\.(\d+)\.", k))})
-    if stem.dim() != 3 or levels < 1 or reps < 1:
-        return None
-    return {"in_channels": int(stem.shape[1]), "m": int(stem.shape[2]), "levels": levels, "reps": reps,
-            "num_classes": int(sem.shape[0]), "embed_dim": int(emb.shape[0])}
-
-
-def _config_from(spec: Any, what: str) -> dict[str, int | None]:
-    if spec is None:
-        return {}
-    if not isinstance(spec, dict):
-        raise ExportError(f"{what}: expected a mapping, got {type(spec).__name__}")
-    target = spec.get("_target_")
-    if target is not None and target not in _MODEL_TARGETS:
-        raise ExportError(f"{what}: _target_ {target!r} is not an InsConvNet (or its LightningModule)")
-    return {k: spec[k] for k in NET_CONFIG_KEYS if k in spec}
-
-
-def read_network(ckpt: str | Path, model_cfg: dict | None = None, net_prefix: str = "net.") -> tuple[InsConvNet, dict]:
-    """The network of a checkpoint or plain state dict, and a provenance record.
-
-    Config precedence: ``model_cfg`` > the checkpoint's ``hyper_parameters`` > inferred from
-    the state dict. Raises :class:`ExportError` for an unreadable file, a checkpoint without
-    ``net_prefix`` parameters, or weights that do not fit the config.
-    """
-    p = Path(ckpt)
-    if not p.is_file():
-        raise ExportError(f"ckpt: {p} not found")
-    hparams: dict = {}
-    if p.suffix == ".safetensors":
-        try:
-            state, kind = load_file(str(p)), "safetensors state dict"
-        except Exception as e:  # noqa: BLE001
-            raise ExportError(f"ckpt: {p}: cannot read safetensors ({e})") from e
-    else:
-        try:
-            obj = torch.load(p, map_location="cpu", weights_only=True)
-        except Exception as e:  # noqa: BLE001 - re-raised with the file name
-            raise ExportError(f"ckpt: {p}: cannot load with weights_only=True ({e})") from e
-        if isinstance(obj, dict) and "state_dict" in obj:
-            kind = "lightning checkpoint"
-            hparams = dict(obj.get("hyper_parameters") or {})
-            full = obj["state_dict"]
-            state = {k[len(net_prefix):]: v for k, v in full.items() if k.startswith(net_prefix)}
-            if not state:
-                some = list(full)[:3]
-                raise ExportError(f"ckpt: {p}: no parameters under {net_prefix!r} (keys look like {some}); "
-                                  "is it a checkpoint of another model?")
-        elif isinstance(obj, dict) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
-            state, kind = obj, "state dict"
-        else:
-            raise ExportError(f"ckpt: {p}: neither a Lightning checkpoint nor a state dict of tensors")
-    cfg: dict[str, Any] = {}
-    inferred = infer_model_config(state)
-    if inferred is None:
-        raise ExportError(f"ckpt: {p}: not an InsConvNet state dict (no backbone.stem / heads weights); "
-                          "is it a checkpoint of another model?")
-    cfg.update(inferred)
-    cfg.update({k: v for k, v in _config_from(hparams, "hyper_parameters").items() if v is not None})
-    cfg.update({k: v for k, v in _config_from(model_cfg, "model").items() if v is not None})
-    try:
-        cfg = check_model_config({k: int(v) for k, v in cfg.items()}, "model")
-        model = InsConvNet(**cfg)
-        check_state_dict(model, state, f"ckpt {p}")
-    except (ArtifactError, ValueError) as e:
-        raise ExportError(f"{e}; is it a checkpoint of another model?") from e
-    model.load_state_dict(state)
-    return model.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg}
 
 
 # -- sequences ----------------------------------------------------------------------------------
@@ -242,7 +151,10 @@ def export(cfg: Any) -> dict:
     torch.manual_seed(int(c.get("seed", 0)))
     t_start = time.perf_counter()
 
-    model, source = read_network(c["ckpt"], c.get("model"), c.get("net_prefix", "net."))
+    try:
+        model, source = read_network(c["ckpt"], c.get("model"), c.get("net_prefix", "net."))
+    except CheckpointError as e:
+        raise ExportError(f"ckpt: {e}") from e
     model = model.to(device=torch_device(c.get("device")), dtype=dtype).eval()
     cfg_model = source["config"]
     log.info("exporting %s (%s): %s", source["checkpoint"], source["kind"], cfg_model)

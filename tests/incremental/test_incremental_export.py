@@ -14,7 +14,8 @@ from incremental.inckit import tiny_model
 from safetensors.torch import save_file
 
 from insconv.incremental import load
-from insconv.tasks.export import ExportError, export, infer_model_config
+from insconv.lit.checkpoint import infer_model_config
+from insconv.tasks.export import ExportError, export
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -181,14 +181,38 @@ def test_checkpoint_weights_only_and_without_hydra(tiny_cache_dir, tmp_path):
     assert int(n) == sum(p.numel() for p in mod.net.parameters()) and training == "False"
 
 
-def test_load_network_errors(tmp_path):
-    from insconv.lit.checkpoint import load_network
+def test_read_network_errors_name_the_file(tmp_path):
+    from insconv.lit.checkpoint import CheckpointError, read_network
 
-    with pytest.raises(ValueError, match="not found"):
-        load_network(tmp_path / "none.ckpt")
+    with pytest.raises(CheckpointError, match="none.ckpt: checkpoint file not found"):
+        read_network(tmp_path / "none.ckpt")
     torch.save({"foo": 1}, tmp_path / "bad.ckpt")
-    with pytest.raises(ValueError, match="not an insconv"):
-        load_network(tmp_path / "bad.ckpt")
+    with pytest.raises(ValueError, match="bad.ckpt: neither a Lightning checkpoint nor a state dict"):
+        read_network(tmp_path / "bad.ckpt")
+    mod = InsConvLitModule(**NET)
+    torch.save({"state_dict": {f"net.{k}": v for k, v in mod.net.state_dict().items()},
+                "hyper_parameters": {**NET, "m": NET["m"] * 2}}, tmp_path / "other.ckpt")
+    with pytest.raises(CheckpointError, match="other.ckpt: tensor .* the model config .* needs"):
+        read_network(tmp_path / "other.ckpt")
+
+
+def test_read_network_takes_checkpoints_and_state_dicts_alike(tmp_path):
+    from safetensors.torch import save_file
+
+    from insconv.lit.checkpoint import read_network
+
+    mod = InsConvLitModule(**NET)
+    state = mod.net.state_dict()
+    torch.save({"state_dict": {f"net.{k}": v for k, v in state.items()}, "hyper_parameters": dict(NET)},
+               tmp_path / "m.ckpt")
+    save_file({k: v.contiguous() for k, v in state.items()}, str(tmp_path / "m.safetensors"))
+    torch.save(state, tmp_path / "m.pt")
+    for name, kind in (("m.ckpt", "lightning checkpoint"), ("m.safetensors", "safetensors state dict"),
+                       ("m.pt", "state dict")):
+        net, record = read_network(tmp_path / name)
+        assert record["kind"] == kind and record["config"] == mod.net.config and not net.training
+        assert all(torch.equal(net.state_dict()[k], v) for k, v in state.items())
+    assert read_network(tmp_path / "m.ckpt")[1]["hyper_parameters"]["m"] == NET["m"]
 
 
 def test_batchnorm_recalibration_is_the_average_over_the_inputs(tiny_cache_dir):
