@@ -340,7 +340,7 @@ class InstanceFusion:
         return out
 
     def update(self, keys, instance_ids, means, voxel_labels) -> FusionStep:
-        """Fuse one frame's instances.
+        """Fuse one frame's instances (the five steps of the module docstring).
 
         Args:
             keys: int64 ``[N]`` unique keys of the voxels clustered this frame (all of them,
@@ -357,7 +357,6 @@ class InstanceFusion:
         if self._dim is None and kk:
             self._dim = int(u.shape[1])
             self._means = torch.zeros(self._size.numel(), self._dim, dtype=torch.float32)
-        cap = self._size.numel()
 
         # voxels' previous owners and labels
         pos = self._rows.find(keys)
@@ -366,17 +365,40 @@ class InstanceFusion:
         old_label = torch.where(old_owner > 0, _at(self._label, pos, IGNORE_INDEX), IGNORE_INDEX)
         n_j = torch.bincount(ids, minlength=kk + 1)[1:]
         size_before = self._size.clone()
-
         contact = None
         if self.contact_radius is not None and kk and len(self._rows):
-            contact = self._contact(keys, ids, kk, cap)  # [cap, K], owners before the frame
+            contact = self._contact(keys, ids, kk, self._size.numel())  # [cap, K], owners before the frame
 
-        # 1. matching
+        tgt, is_new = self._match(ids, u, n_j, found & (ids > 0) & (old_owner > 0), old_owner, contact)
+        grown = self._size.numel() - size_before.numel()
+        size_before = torch.cat([size_before, torch.zeros(grown, dtype=torch.int64)])
+        new_owner = tgt[ids]
+        if not self.release_unassigned:
+            new_owner = torch.where(ids == 0, old_owner, new_owner)
+        self._move_voxels(old_owner, old_label, new_owner, lab)
+        self._update_means(tgt, u, n_j)
+        merged = self._merge(old_owner, new_owner, tgt, size_before, contact)
+        removed = self._remove_small()
+        self._write_voxels(keys, pos, new_owner, lab, merged, removed)
+
+        assignment = tgt[1:].clone()
+        if removed and kk:
+            assignment[~self._alive[assignment]] = 0
+        return FusionStep(assignment, is_new, merged, removed)
+
+    def _match(self, ids: Tensor, u: Tensor, n_j: Tensor, pair: Tensor, old_owner: Tensor,
+               contact: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Step 1: the target of every current instance (a matched global id or a new one).
+
+        ``pair`` bool ``[N]``: voxels of a current instance owned before. Returns ``tgt`` int64
+        ``[K + 1]`` (``tgt[j]`` for current instance ``j``, ``tgt[0] = 0``) and ``is_new`` bool
+        ``[K]``; grows the tables for the new ids and marks them alive."""
+        kk = u.shape[0]
+        cap = self._size.numel()
         target = [0] * kk
         created = [False] * kk
         alive_ids = torch.nonzero(self._alive).squeeze(1)
         if kk and alive_ids.numel():
-            pair = found & (ids > 0) & (old_owner > 0)
             overlap = torch.zeros(cap, kk, dtype=torch.float32)
             overlap.index_put_(
                 (old_owner[pair], ids[pair] - 1), torch.ones(int(pair.sum())), accumulate=True
@@ -412,17 +434,14 @@ class InstanceFusion:
                 created[j] = True
                 self._next_id += 1
         self._grow(self._next_id)
-        cap = self._size.numel()
-        size_before = torch.cat([size_before, torch.zeros(cap - size_before.numel(), dtype=torch.int64)])
         tgt = torch.tensor([0, *target], dtype=torch.int64)
         is_new = torch.tensor(created, dtype=torch.bool)
         if is_new.any():
             self._alive[tgt[1:][is_new]] = True
+        return tgt, is_new
 
-        # 2. ownership, histograms, sizes
-        new_owner = tgt[ids]
-        if not self.release_unassigned:
-            new_owner = torch.where(ids == 0, old_owner, new_owner)
+    def _move_voxels(self, old_owner: Tensor, old_label: Tensor, new_owner: Tensor, lab: Tensor) -> None:
+        """Step 2: sizes and label histograms follow the voxels from their old to their new owner."""
         had = old_owner > 0
         self._size.index_put_((old_owner[had],), torch.full((int(had.sum()),), -1), accumulate=True)
         v = had & (old_label != IGNORE_INDEX)
@@ -436,23 +455,30 @@ class InstanceFusion:
             (new_owner[v], lab[v]), torch.ones(int(v.sum()), dtype=torch.int64), accumulate=True
         )
 
-        # 3. means of the targets
-        if kk:
-            valid = n_j > 0
-            tj, nj = tgt[1:][valid], n_j[valid].to(torch.float32)
-            sum_n = torch.zeros(cap, dtype=torch.float32).index_add_(0, tj, nj)
-            sum_u = torch.zeros(cap, u.shape[1], dtype=torch.float32).index_add_(
-                0, tj, u[valid] * nj.unsqueeze(1)
-            )
-            ts = torch.unique(tj)
-            w = (self._size[ts].to(torch.float32) - sum_n[ts]).clamp(min=0).unsqueeze(1)
-            self._means[ts] = (w * self._means[ts] + sum_u[ts]) / (w + sum_n[ts].unsqueeze(1))
+    def _update_means(self, tgt: Tensor, u: Tensor, n_j: Tensor) -> None:
+        """Step 3: each target's mean becomes the count-weighted mean of its old mean (over the
+        voxels it kept) and the means of the current instances it took."""
+        if u.shape[0] == 0:
+            return
+        cap = self._size.numel()
+        valid = n_j > 0
+        tj, nj = tgt[1:][valid], n_j[valid].to(torch.float32)
+        sum_n = torch.zeros(cap, dtype=torch.float32).index_add_(0, tj, nj)
+        sum_u = torch.zeros(cap, u.shape[1], dtype=torch.float32).index_add_(
+            0, tj, u[valid] * nj.unsqueeze(1)
+        )
+        ts = torch.unique(tj)
+        w = (self._size[ts].to(torch.float32) - sum_n[ts]).clamp(min=0).unsqueeze(1)
+        self._means[ts] = (w * self._means[ts] + sum_u[ts]) / (w + sum_n[ts].unsqueeze(1))
 
-        # 4. merge instances mostly taken by one target
-        remap = torch.arange(cap, dtype=torch.int64)
-        remapped = False
+    def _merge(self, old_owner: Tensor, new_owner: Tensor, tgt: Tensor, size_before: Tensor,
+               contact: Tensor | None) -> dict[int, int]:
+        """Step 4: ``{g: t}``, the instances absorbed into a target this frame (most of their
+        voxels moved to it, or adjacent and alike when ``merge_adjacent``); absorbs them."""
+        cap = self._size.numel()
+        target = tgt[1:].tolist()
         merged: dict[int, int] = {}
-        moved = had & has & (old_owner != new_owner)
+        moved = (old_owner > 0) & (new_owner > 0) & (old_owner != new_owner)
         if moved.any():
             targets = set(target)
             code = old_owner[moved] * cap + new_owner[moved]
@@ -473,20 +499,24 @@ class InstanceFusion:
                 merged.setdefault(g, t)
         for g in sorted(merged):
             self._absorb(g, merged[g])
-            remap[g] = merged[g]
-            remapped = True
+        return merged
 
-        # 5. remove instances that became too small
+    def _remove_small(self) -> list[int]:
+        """Step 5: the ids of the live instances left with fewer than ``min_instance_size``
+        voxels, removed."""
         small = torch.nonzero(self._alive & (self._size < self.min_instance_size)).squeeze(1)
-        removed = small.tolist()
-        if removed:
+        if small.numel():
             self._alive[small] = False
             self._hist[small] = 0
             self._size[small] = 0
-            remap[small] = 0
-            remapped = True
+        return small.tolist()
 
-        # write the voxel table (voxels left without an owner stay in it with owner 0)
+    def _write_voxels(self, keys: Tensor, pos: Tensor, new_owner: Tensor, lab: Tensor,
+                      merged: dict[int, int], removed: list[int]) -> None:
+        """The voxel table after the frame: the clustered voxels' owners and labels (voxels left
+        without an owner stay with owner 0), then every owner renamed by the merges (``g -> t``)
+        and the removals (``-> 0``)."""
+        found = pos >= 0
         self._owner.data[pos[found]] = new_owner[found]
         self._label.data[pos[found]] = lab[found]
         ins = ~found & (new_owner > 0)
@@ -494,10 +524,9 @@ class InstanceFusion:
             self._rows.add(keys[ins])
             self._owner.append(new_owner[ins])
             self._label.append(lab[ins])
-        if remapped:
+        if merged or removed:
+            remap = torch.arange(self._size.numel(), dtype=torch.int64)
+            for g in sorted(merged):
+                remap[g] = merged[g]
+            remap[torch.tensor(removed, dtype=torch.int64)] = 0
             self._owner.data[:] = remap[self._owner.data]
-
-        assignment = tgt[1:].clone()
-        if removed and kk:
-            assignment[~self._alive[assignment]] = 0
-        return FusionStep(assignment, is_new, merged, removed)
