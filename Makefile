@@ -15,8 +15,12 @@ test: setup
 test-all: setup
 	$(PY) -m pytest -q -m "" --timeout=1800
 
+# ruff (line length enforced), then the functions of the highest McCabe complexity (a report)
 lint: setup
 	.venv/bin/ruff check insconv tests bench data export train.py eval.py
+	@echo "complexity > 10 (McCabe; report only):"
+	@.venv/bin/ruff check --select C901 --config 'lint.mccabe.max-complexity=10' --exit-zero \
+		--output-format concise --no-cache insconv | grep C901 | sort -t'(' -k2 -n -r
 
 bench: setup
 	$(PY) bench/sparse_conv.py

@@ -113,7 +113,8 @@ def train_step(device: str, quick: bool, out: Path) -> StepResult:
 
 def online_step(device: str, quick: bool, out: Path, recording: Path) -> StepResult:
     cmd = [sys.executable, "bench/online_replay.py", "replay", "--recording", str(recording), "--device", device,
-           "--methods", "ins_np+unc", "--json", str(out / "online.json"), *(["--frames", "6"] if quick else [])]  # fmt: skip
+           "--methods", "ins_np+unc", "--json", str(out / "online.json"),
+           *(["--frames", "6"] if quick else [])]  # fmt: skip
     step = StepResult("online", cmd)
     if not recording.is_file():
         step.note = f"not run: no recording at {recording} (make gpu-prepare writes it)"

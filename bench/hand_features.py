@@ -92,15 +92,17 @@ def score(model: HistGradientBoostingClassifier, rooms: list[tuple[np.ndarray, n
             "iou": {c: float(v) for c, v in zip(SCANNET20_CLASSES, s["iou"].tolist()) if v == v}}  # fmt: skip
 
 
-def fit(rooms: list[tuple[np.ndarray, np.ndarray]], samples: int, iters: int, seed: int) -> HistGradientBoostingClassifier:
+def fit(rooms: list[tuple[np.ndarray, np.ndarray]], samples: int, iters: int,
+        seed: int) -> HistGradientBoostingClassifier:
     x = np.concatenate([r[0] for r in rooms])
     y = np.concatenate([r[1] for r in rooms])
     keep = np.flatnonzero(y != IGNORE_INDEX)
     rng = np.random.default_rng(seed)
     if keep.size > samples:
         keep = rng.choice(keep, samples, replace=False)
-    model = HistGradientBoostingClassifier(max_iter=iters, learning_rate=0.1, max_leaf_nodes=63, class_weight="balanced",
-                                           early_stopping=False, random_state=seed)  # fmt: skip
+    model = HistGradientBoostingClassifier(max_iter=iters, learning_rate=0.1, max_leaf_nodes=63,
+                                           class_weight="balanced", early_stopping=False,
+                                           random_state=seed)  # fmt: skip
     return model.fit(x[keep], y[keep])
 
 

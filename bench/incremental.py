@@ -119,7 +119,8 @@ def run(args, voxel: float) -> dict:
             return f"{rec['err'][m][k]:.3g}" if m in rec["err"] else "-"
 
         cells = [t, rec["scene"], rec["input"], rec["new"], f"{rec['full']:.0f}"] + \
-            [f"{rec['ms'][m]:.0f}" for m in nets] + [f"{rec['full'] / rec['ms'][m]:.1f}" for m in nets if m != "exact"] + \
+            [f"{rec['ms'][m]:.0f}" for m in nets] + \
+            [f"{rec['full'] / rec['ms'][m]:.1f}" for m in nets if m != "exact"] + \
             [e("ins", "mse"), e("ins", "kl"), e("ins", "changed_argmax"), e("ins_np", "mse"), e("ins_np", "kl"),
              e("ins_np", "changed_argmax"), f"{rec['err'].get('exact', float('nan')):.2g}"]
         print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
@@ -194,11 +195,12 @@ def main() -> None:
         args.voxels, args.frames, args.start_frames, args.calib_frames = [0.05], 6, 40, 3
         args.m, args.levels, args.reps = 16, 5, 1
     torch.set_num_threads(args.threads)
-    net_desc = f"artifact {args.artifact}" if args.artifact else f"random m{args.m} levels {args.levels} reps {args.reps}"
+    net_desc = (f"artifact {args.artifact}" if args.artifact
+                else f"random m{args.m} levels {args.levels} reps {args.reps}")
     print(f"# bench/incremental.py: room seed {args.room_seed} ({args.room_type}), {args.width}x{args.height}, "
           f"{args.frame_step} frames per change set, {args.start_frames} in the initial scene, {net_desc}")
-    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+          f"torch {torch.__version__}, load average {os.getloadavg()[0]:.1f}")
     summary([run(args, v) for v in args.voxels])
 
 

@@ -133,23 +133,24 @@ def main() -> None:
           f"theta {args.theta}, context radius {args.context_radius}, refresh every {args.refresh_every}, "
           f"{lag}full timed every {args.full_every} frames, "
           f"instance fusion: {args.fusion} settings")
-    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
-          f"load average {os.getloadavg()[0]:.1f}\n")
+    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+          f"torch {torch.__version__}, load average {os.getloadavg()[0]:.1f}\n")
     rows = [r for v in args.voxels for r in run(args, v, seq, labeler)]
     print("| voxel | method | frames | final voxels | pts / frame | network ms | full network ms | speed-up "
           "| joint ms | joint p95 / max ms | full joint ms | speed-up | FPS joint | FPS joint full |")
     print("|" + " --- |" * 14)
     for r in rows:
         print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | {r['frames']} | {r['voxels']} | {r['points']:.0f} | "
-              f"{r['ins_net']:.1f} | {r['full_net']:.1f} | {r['full_net'] / r['ins_net']:.1f}x | {r['ins_joint']:.1f} | "
-              f"{r['ins_joint_p95']:.0f} / {r['ins_joint_max']:.0f} | {r['full_joint']:.1f} | "
+              f"{r['ins_net']:.1f} | {r['full_net']:.1f} | {r['full_net'] / r['ins_net']:.1f}x | "
+              f"{r['ins_joint']:.1f} | {r['ins_joint_p95']:.0f} / {r['ins_joint_max']:.0f} | {r['full_joint']:.1f} | "
               f"{r['full_joint'] / r['ins_joint']:.1f}x | {1e3 / r['ins_joint']:.1f} | {1e3 / r['full_joint']:.2f} |")
     print("\nPer-frame stage means (ms; the incremental rows' joint time is selection + network + refresh "
           "+ clustering + fusion + semantic):\n")
     print("| voxel | method | " + " | ".join(STAGES) + " |")
     print("|" + " --- |" * (2 + len(STAGES)))
     for r in rows:
-        print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | " + " | ".join(f"{r['stages'][s]:.1f}" for s in STAGES) + " |")
+        print(f"| {100 * r['voxel']:.0f} cm | {r['label']} | " +
+              " | ".join(f"{r['stages'][s]:.1f}" for s in STAGES) + " |")
     print("\nTargets (ins_np+unc): network >= 10x, joint >= 15x faster than full (paper: 6.5x and 11x), "
           "final-scene mIoU within 1 point and AP@50 within 2 points of full (with --artifact).")
     for r in rows:

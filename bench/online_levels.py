@@ -188,7 +188,8 @@ def main() -> None:
           f"{'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, theta {args.theta}, "
           f"context radius {args.context_radius}, coarse lag {pipe.network.net.coarse_lag} (from, every), "
           f"refresh every {args.refresh_every}")
-    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
+    print(f"# {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+          f"torch {torch.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}; read bandwidth (matrix-vector, 64 MB) {bw:.1f} GB/s, "
           f"GEMM rate (2048^3 mm) {rate / 1e9:.0f} GFLOP/s\n")
     print(f"{steps} steps: {1e3 * np.mean(plain):.1f} ms per step (median {1e3 * np.median(plain):.1f}), "
@@ -214,7 +215,8 @@ def main() -> None:
               f"{flops / 1e9:.3f} | {nbytes / 1e6:.1f} | {row['conv matmul']:.2f} | {row['floor']:.2f} |")
     print(f"| all | {sites[0]} | {sum(count.values())} | {sum(weights.values()) / 1e6:.1f} | | {total['matmul']:.2f} | "
           f"{total['rest']:.2f} | {total['down/up']:.2f} | {total['pointwise']:.2f} | {total['other']:.2f} | "
-          f"{total['flops'] / 1e9:.3f} | {total['bytes'] / 1e6:.1f} | {total['conv matmul']:.2f} | {total['floor']:.2f} |")
+          f"{total['flops'] / 1e9:.3f} | {total['bytes'] / 1e6:.1f} | {total['conv matmul']:.2f} | "
+          f"{total['floor']:.2f} |")
     step = 1e3 * np.mean(plain)
     print(f"\nPer step, amortised. GEMM floor: every conv's useful multiply-adds at the GEMM rate or its "
           f"non-empty weight slices at the read bandwidth, whichever bounds the call. With the conv matmuls at "

@@ -55,7 +55,8 @@ def main() -> None:
 
     t = res.timing()
     print(f"# bench/online_long.py: {room.name}, {args.frames} frames ({args.loops} loops), "
-          f"{100 * args.voxel:.0f} cm, {args.method}, {'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
+          f"{100 * args.voxel:.0f} cm, {args.method}, "
+          f"{'artifact ' + args.artifact if args.artifact else 'm32, random weights'}, "
           f"refresh every {args.refresh_every} (outputs {'used' if args.use_refresh_outputs else 'discarded'}); "
           f"{torch.get_num_threads()} threads; wall {wall:.0f} s\n")
     print(f"processed {len(res.records)} frames, skipped {len(res.skipped)}, final voxels {res.memory[-1][1]}, "

@@ -376,13 +376,16 @@ def main() -> None:
             print(f"- fp32 >= 3x spconv 1 thread: {spf / f32:.2f}x -> {'met' if spf >= 3 * f32 else 'MISSED'}")
             if use_bf16:
                 print(f"- bf16 >= 6x spconv 1 thread: {spf / fb:.2f}x -> {'met' if spf >= 6 * fb else 'MISSED'}")
-            print(f"- map build <= spconv: {ms_map:.1f} vs {sp_map:.1f} ms -> {'met' if ms_map <= sp_map else 'MISSED'}")
+            print(f"- map build <= spconv: {ms_map:.1f} vs {sp_map:.1f} ms -> "
+                  f"{'met' if ms_map <= sp_map else 'MISSED'}")
         goal = 0.3 if cuda else 0.4  # issue 22 (GPU, TF32 off) / issue 2 (CPU)
-        print(f"- fp32 >= {100 * goal:.0f}% of fp32 GEMM peak: {100 * frac:.0f}% -> {'met' if frac >= goal else 'MISSED'}")
+        print(f"- fp32 >= {100 * goal:.0f}% of fp32 GEMM peak: {100 * frac:.0f}% -> "
+              f"{'met' if frac >= goal else 'MISSED'}")
         print(f"- fwd+bwd <= 3x fwd: {fwb / f32:.2f}x -> {'met' if fwb <= 3 * f32 else 'MISSED'}")
 
     if args.json is not None:
-        fig = {"device": str(dev), "machine": machine + _cpu_name(), "voxel": args.voxel, "voxels": n, "ssc_pairs": pairs, "threads": nt, "bitwise_equal": same,
+        fig = {"device": str(dev), "machine": machine + _cpu_name(), "voxel": args.voxel, "voxels": n,
+               "ssc_pairs": pairs, "threads": nt, "bitwise_equal": same,
                "bf16_native": bf16_native, "gemm_fp32_gflops": peak[nt] / 1e9, "map_ms": ms_map}  # fmt: skip
         if use_bf16:
             fig["gemm_bf16_gflops"] = peak16[nt] / 1e9

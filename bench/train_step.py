@@ -345,7 +345,8 @@ def run_main_job(overrides: list[str], threads: int, rounds: int, warmup: int, d
             "step_s": statistics.median(steps), "forward_s": statistics.median(fwds),
             "voxels_per_s": sum(voxels) / sum(steps), "loader_s_per_group": load_s,
             "groups_per_step": int(cfg.data.batch_size), "conv_gflop_step": 3 * 2 * statistics.median(macs) / 1e9,
-            "gemm_peak_gflops": peak, "peak_rss_mib": _peak_rss_mib(), "step_rss_mib": _peak_rss_mib() - base}  # fmt: skip
+            "gemm_peak_gflops": peak, "peak_rss_mib": _peak_rss_mib(),
+            "step_rss_mib": _peak_rss_mib() - base}  # fmt: skip
 
 
 def _spconv_available() -> bool:
@@ -405,7 +406,8 @@ def main() -> None:
             results.append(json.loads(p.stdout.strip().splitlines()[-1]))
         print(f"  {case}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     print(f"## Training step ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch "
-          f"{torch.__version__}, device {args.device}; insconv at {args.threads} thread(s), spconv at 1)\n")  # fmt: skip
+          f"{torch.__version__}, device {args.device}; insconv at {args.threads} thread(s), "
+          "spconv at 1)\n")  # fmt: skip
     print("Group = complete reference room + partial scenes at 1/3 and 2/3 (sweep prefixes); step = forward,"
           " 4 losses, backward, AdamW. Median of", args.rounds, "round(s) after", args.warmup, "warm-up.\n")
     mem_col = "CUDA peak MiB" if args.device.startswith("cuda") else "peak RSS MiB (step rise)"
@@ -430,7 +432,8 @@ def main() -> None:
     for r in main_rows:
         floor = r["conv_gflop_step"] / r["gemm_peak_gflops"]
         print(f"\nMain job ({r['groups_per_step']} groups per step, median of {args.rounds} batches): loader "
-              f"{r['loader_s_per_group']:.3f} s per group ({r['loader_s_per_group'] * r['groups_per_step'] / r['step_s']:.2f}"
+              f"{r['loader_s_per_group']:.3f} s per group "
+              f"({r['loader_s_per_group'] * r['groups_per_step'] / r['step_s']:.2f}"
               f" of a step); {r['voxels_per_s']:,.0f} voxels/s; sparse-conv arithmetic {r['conv_gflop_step']:.2f} GFLOP"
               f" per step (forward, dx, dW) = {floor:.3f} s at the measured {r['gemm_peak_gflops']:.0f} GFLOP/s"
               f" GEMM peak, {floor / r['step_s']:.0%} of the step.")  # fmt: skip

@@ -38,8 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="worker processes (%(default)s)")
     p.add_argument("--force", action="store_true", help="rebuild finished scenes too")
     a = p.parse_args(argv)
-    cfg = replace(d, num_train=a.train, num_val=a.val, extra_train=a.extra_train, frames=a.frames, width=a.width, height=a.height,
-                  voxel_size=a.voxel_size, levels=tuple(a.levels), seed=a.seed, room_types=tuple(a.room_types),
+    cfg = replace(d, num_train=a.train, num_val=a.val, extra_train=a.extra_train, frames=a.frames, width=a.width,
+                  height=a.height, voxel_size=a.voxel_size, levels=tuple(a.levels), seed=a.seed,
+                  room_types=tuple(a.room_types),
                   noise=not a.no_noise, use_catalog=not a.no_catalog)
     rep = build_dataset(a.out, cfg, workers=a.workers, progress=True, force=a.force)
     print(rep.summary())

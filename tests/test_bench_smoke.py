@@ -87,7 +87,8 @@ def test_results_script_trains_exports_and_tabulates_over_seeds(tiny_cache_dir, 
     env = dict(os.environ, PY=sys.executable, SEEDS="1 2", RUNS=str(tmp_path / "runs"), ART=str(tmp_path / "art"),
                OUT=str(tmp_path / "out"), RESULTS=str(results), SCENES="null", FRAME_STEP="1",
                TRAIN_OVERRIDES=" ".join([*train, "trainer.max_epochs=1", "validate_best=false"]),
-               EXPORT_OVERRIDES="export=quick", ABLATION_OVERRIDES=" ".join(ablation), WANDB_MODE="offline")  # fmt: skip
+               EXPORT_OVERRIDES="export=quick", ABLATION_OVERRIDES=" ".join(ablation),
+               WANDB_MODE="offline")  # fmt: skip
     res = subprocess.run(["bash", str(BENCH / "results.sh")], cwd=repo, env=env, capture_output=True, text=True,
                          timeout=900)  # fmt: skip
     assert res.returncode == 0, res.stderr[-4000:]

@@ -28,7 +28,8 @@ def test_gpu_check_runs_every_step_on_the_cpu(tmp_path):
                    timeout=300, cwd=tmp_path)  # fmt: skip
     out = tmp_path / "check"
     res = subprocess.run([sys.executable, str(BENCH / "gpu_check.py"), "--device", "cpu", "--quick", "--out", str(out),
-                          "--recording", str(rec)], capture_output=True, text=True, timeout=600, cwd=tmp_path)  # fmt: skip
+                          "--recording", str(rec)], capture_output=True, text=True, timeout=600,
+                         cwd=tmp_path)  # fmt: skip
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     steps = {s["name"]: s for s in summary["steps"]}

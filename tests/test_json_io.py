@@ -23,4 +23,5 @@ def test_write_json_is_strict_json(tmp_path):
     path = write_json(tmp_path / "sub" / "r.json", {"miou": np.float64(math.nan), "ap": torch.tensor([0.25])})
     text = path.read_text()
     assert "NaN" not in text and text.endswith("\n")
-    assert json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c))) == {"miou": None, "ap": [0.25]}
+    assert (json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c))) ==
+            {"miou": None, "ap": [0.25]})

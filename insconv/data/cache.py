@@ -44,7 +44,8 @@ from insconv.data.scene import FrameSequence, Scene
 
 CACHE_VERSION = 2  # bump when the cache layout or the reconstruction changes
 META = "meta.json"
-_POINT_FILES = {"coord": "coords", "color": "colors", "normal": "normals", "segment20": "semantic", "instance": "instance"}
+_POINT_FILES = {"coord": "coords", "color": "colors", "normal": "normals", "segment20": "semantic",
+                "instance": "instance"}
 _VOXEL_EXTRA = {"grid": "grid", "tsdf": "tsdf", "weight": "weight"}
 _DISK_DTYPES = {"segment20": np.int16, "instance": np.int32}
 FAR_FROM_MESH_WARN = 0.1
@@ -283,7 +284,8 @@ def build_scene_cache(
             if far > FAR_FROM_MESH_WARN:
                 warnings.warn(f"{scene.name}: {100 * far:.1f} % of the reconstructed voxels lie more than "
                               f"{tol:.3f} m from the labelled mesh and are labelled ignore (usually 1-2 %): "
-                              "check the depth scale, the intrinsics and the pose convention", stacklevel=2)  # fmt: skip
+                              "check the depth scale, the intrinsics and the pose convention",
+                              stacklevel=2)  # fmt: skip
     return write_scene_cache(folder, scene, params, recon, first, extra_meta)
 
 

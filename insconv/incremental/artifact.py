@@ -112,7 +112,8 @@ def parse_neighbour(tensors: dict[str, torch.Tensor], net: IncrementalNet, where
             raise ArtifactError(f"{where}: neighbour weights for {name!r}, which is no SSC layer of the model")
         if set(parts) != {"weight", "bias", "gamma"}:
             raise ArtifactError(f"{where}: layer {name!r} needs weight, bias and gamma, has {sorted(parts)}")
-        if tuple(parts["weight"].shape) != (op.in_channels,) or parts["bias"].numel() != 1 or parts["gamma"].numel() != 1:
+        if (tuple(parts["weight"].shape) != (op.in_channels,) or parts["bias"].numel() != 1
+                or parts["gamma"].numel() != 1):
             raise ArtifactError(f"{where}: layer {name!r}: weight {list(parts['weight'].shape)} (needs "
                                 f"[{op.in_channels}]), bias / gamma must be scalars")
         out[name] = NeighbourWeights(parts["weight"], parts["bias"].reshape(()), parts["gamma"].reshape(()))

@@ -399,7 +399,8 @@ def table_conv(z: Tensor, weight: Tensor | ConvWeight, tables: list[Tensor], ide
     weights at most :data:`ABSENT_WEIGHT_LIMIT` per GEMM saved; up to
     ``max_pairs`` pairs (:data:`PAIR_CONV_MAX_PAIRS`; :data:`FULL_PASS_MAX_PAIRS` in passes from
     an empty state) one gather of the pairs, the GEMMs of the non-empty offsets (one
-    ``grouped_mm`` where it applies, :func:`_pair_conv`) and one scatter-add (measured 1.5-3x faster than the engine on residual sets); above it
+    ``grouped_mm`` where it applies, :func:`_pair_conv`) and one scatter-add (measured 1.5-3x
+    faster than the engine on residual sets); above it
     (full passes) the engine's chunked gather-GEMM-scatter. ``identity``: the first table's
     centre column is ``o -> o`` (``z[o]`` for ``o < n_out``). ``cache``: per-table index
     structures and maps (kept by the caller with the tables), shared by the layers of a

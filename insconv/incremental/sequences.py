@@ -292,5 +292,6 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
             if pending:
                 close()
             else:
-                frames.append(FrameInput(torch.zeros(0, 4, dtype=torch.int32), torch.zeros(0, change_set_channels(features)), 0))
+                frames.append(FrameInput(torch.zeros(0, 4, dtype=torch.int32),
+                                         torch.zeros(0, change_set_channels(features)), 0))
     return Sequence(f"reconstructed({room.name},vs={voxel_size})", frames)

@@ -160,7 +160,8 @@ class InstanceAPEvaluator:
         if inst.shape[0] != n:
             raise ValueError(f"gt_instance: expected {n} entries like gt_semantic, got {inst.shape[0]}")
         if isinstance(pred_masks, (list, tuple)):
-            pred_masks = np.stack([_np(m, "pred_masks", bool) for m in pred_masks]) if pred_masks else np.zeros((0, n), bool)
+            pred_masks = (np.stack([_np(m, "pred_masks", bool) for m in pred_masks]) if pred_masks
+                          else np.zeros((0, n), bool))
         masks = _np(pred_masks, "pred_masks")
         if masks.ndim != 2 or masks.shape[1] != n:
             raise ValueError(f"pred_masks: expected shape [P, {n}], got {masks.shape}")

@@ -338,7 +338,8 @@ def run_ablation(spec: AblationSpec) -> dict[str, Any]:
             rows5.append([name, s, *(sets.drift(label, q) for q in ("network", "updated", "stored", "kl")),
                           (drift_means(per_set[0][label]) or {}).get("frames")])  # fmt: skip
     md.append(md_table(["method", "selection", "MSE network, all sites (1e-3)", "MSE updated sites (1e-3)",
-                        "MSE stored outputs (1e-3)", "KL stored (1e-3)", "frames per set"], rows5, digits=3))  # fmt: skip
+                        "MSE stored outputs (1e-3)", "KL stored (1e-3)", "frames per set"],
+                       rows5, digits=3))  # fmt: skip
     md.append("\nPer-frame MSE of the last-layer features against a full forward of the current "
               "scene, averaged over frames (the paper's definition): of the incremental network's "
               "own estimate at every site (the paper's number), at the frame's updated sites, and of "

@@ -182,7 +182,8 @@ def metrics_rows(runs: Mapping[str, Any]) -> list[list[Any]]:
     return rows
 
 
-METRIC_HEADERS = ["method", "mIoU", "mAcc", "AP", "AP50", "AP25", "AP50 any class", "FPS", "points/frame", "skipped frames"]
+METRIC_HEADERS = ["method", "mIoU", "mAcc", "AP", "AP50", "AP25", "AP50 any class", "FPS", "points/frame",
+                  "skipped frames"]
 VERTEX_HEADERS = ["method", "mIoU", "mAcc", "oAcc", "AP", "AP50", "AP25"]
 
 
@@ -282,12 +283,14 @@ def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str
     for k, r in runs.items():
         for sr in r.results:
             for f in sr.skipped:
-                row = frames_skipped.setdefault((sr.name, f["frame"]), {"file": f.get("file", f["frame"]),
-                                                                        "reason": f["reason"], "methods": []})  # fmt: skip
+                row = frames_skipped.setdefault((sr.name, f["frame"]),
+                                                {"file": f.get("file", f["frame"]), "reason": f["reason"],
+                                                 "methods": []})  # fmt: skip
                 row["methods"].append(k)
     md.append(f"\n## Skipped frames: {len(frames_skipped)}\n")
     if frames_skipped:
-        rows = [(scene, frame, v["file"], "all" if len(v["methods"]) == len(runs) else ", ".join(v["methods"]), v["reason"])
+        rows = [(scene, frame, v["file"], "all" if len(v["methods"]) == len(runs) else ", ".join(v["methods"]),
+                 v["reason"])
                 for (scene, frame), v in frames_skipped.items()]  # fmt: skip
         md.append(md_table(["scene", "frame", "file", "methods", "reason"], rows))
     mem = []

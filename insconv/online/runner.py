@@ -282,7 +282,8 @@ class SequenceResult:
             "timing": self.timing(),
             "curve": self.curve,
             "drift": self.drift(),
-            "memory": [{"frame": f, "voxels": v, "bytes": b, "tsdf_bytes": t, "rss": r} for f, v, b, t, r in self.memory],
+            "memory": [{"frame": f, "voxels": v, "bytes": b, "tsdf_bytes": t, "rss": r}
+                       for f, v, b, t, r in self.memory],
             "wall_seconds": self.wall_seconds,
             "unpredicted_voxels": 0 if self.prediction is None else self.prediction.num_unpredicted,
         }

@@ -261,7 +261,8 @@ def downsample(coords: Tensor) -> tuple[Tensor, KernelMap]:
     Returns the sorted unique parent cells ``[M, 4]`` (``floor(x / 2)``) and the map from the
     ``N`` fine rows to the ``M`` parents; offset ``k = 4*ox + 2*oy + oz`` with
     ``o = x - 2 * parent`` in ``{0, 1}^3``, matching ``conv3d(kernel_size=2, stride=2)``;
-    ValueError naming the first repeated row of ``coords``. The transposed map restores exactly the fine sites (``conv_transpose3d``). Restrict either
+    ValueError naming the first repeated row of ``coords``. The transposed map restores exactly
+    the fine sites (``conv_transpose3d``). Restrict either
     to subsets with :meth:`KernelMap.restrict`.
     """
     n = coords.shape[0]

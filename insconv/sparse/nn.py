@@ -33,7 +33,8 @@ class _SparseConvBase(nn.Module):
 class SubMConv3d(_SparseConvBase):
     """Submanifold conv: outputs on the input sites. weight ``[k^3, C_in, C_out]``."""
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, dilation: int = 1, bias: bool = False):
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, dilation: int = 1,
+                 bias: bool = False):
         super().__init__(in_channels, out_channels, kernel_size**3, bias)
         self.kernel_size = kernel_size
         self.dilation = dilation
@@ -64,7 +65,8 @@ class SparseUpConv3d(_SparseConvBase):
 
     def forward(self, x: SparseTensor, fine: SparseTensor) -> SparseTensor:
         if fine.stride * 2 != x.stride:
-            raise ValueError(f"up conv from stride {x.stride} needs a fine tensor of stride {x.stride // 2}, got {fine.stride}")
+            raise ValueError(f"up conv from stride {x.stride} needs a fine tensor of stride {x.stride // 2}, "
+                             f"got {fine.stride}")
         parents, kmap = fine.down()
         if parents.shape[0] != len(x) or not (x.coords is parents or torch.equal(x.coords, parents)):
             raise ValueError("the coarse tensor does not match the downsampling of `fine`")

@@ -83,7 +83,8 @@ class SparseTensor:
         return self.coords.shape[0]
 
     def __repr__(self) -> str:
-        return f"SparseTensor(n={len(self)}, channels={self.feats.shape[1]}, stride={self.stride}, device={self.device})"
+        return (f"SparseTensor(n={len(self)}, channels={self.feats.shape[1]}, stride={self.stride}, "
+                f"device={self.device})")
 
     @property
     def device(self) -> torch.device:

@@ -154,7 +154,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     net_cfg, hp = record["config"], record["hyper_parameters"]
     dm = instantiate(cfg.data)
     if dm.in_channels != net_cfg["in_channels"]:
-        raise ValueError(f"data.features give {dm.in_channels} channels but the checkpoint expects {net_cfg['in_channels']}")
+        raise ValueError(f"data.features give {dm.in_channels} channels but the checkpoint expects "
+                         f"{net_cfg['in_channels']}")
     dm.prepare_data()
     train_names, val_names = dm.split_names()
     if cfg.split not in ("train", "val"):

@@ -108,7 +108,8 @@ def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None 
     make_network = make_network or network_factory(cfg)
     pipe_kw = OmegaConf.to_container(oc.pipeline, resolve=True)
 
-    def make(method: str, uncertainty: bool, fusion: Mapping[str, Any] | None = None, **overrides: Any) -> OnlinePipeline:
+    def make(method: str, uncertainty: bool, fusion: Mapping[str, Any] | None = None,
+             **overrides: Any) -> OnlinePipeline:
         return OnlinePipeline(
             PipelineConfig(method=method, uncertainty=uncertainty, **{**pipe_kw, **overrides}),
             make_network(method),
@@ -261,9 +262,11 @@ def run_ablation_task(cfg: DictConfig) -> dict[str, Any]:
         f"data: `{d.root}` split `{ab.split}`, {len(seqs)} sequences "
         f"({', '.join(s.name for s in seqs)}), frame step {ab.frame_step}, max frames {ab.max_frames}",
         f"voxel size {cfg.online.reconstruction.voxel_size} m; network: {source}; "
-        f"Table 6 model: {nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
+        "Table 6 model: "
+        f"{nc.get('artifact') or nc.get('checkpoint') or ('random weights' if nc.get('model') else 'none')}",
         f"pipeline: theta {pipe.theta}, refresh every {pipe.refresh_every} frames, "
-        f"instance fusion: the paper's rule (no contact gate, no adjacency merge), alpha {cfg.online.instance_fusion.alpha}, "
+        "instance fusion: the paper's rule (no contact gate, no adjacency merge), "
+        f"alpha {cfg.online.instance_fusion.alpha}, "
         f"except the online-defaults row: {_fusion_text(cfg.online.instance_fusion)}",
     ]
     if ab.get("note"):
@@ -279,7 +282,8 @@ def _fusion_text(fusion: DictConfig) -> str:
     gate = fusion.get("contact_radius")
     return (f"contact gate {'off' if gate is None else f'{gate} voxel(s)'}, "
             f"adjacency merge {'on' if fusion.get('merge_adjacent') else 'off'}, "
-            f"re-observed voxels outside every instance {'released' if fusion.get('release_unassigned', True) else 'keep their instance'}, "
+            "re-observed voxels outside every instance "
+            f"{'released' if fusion.get('release_unassigned', True) else 'keep their instance'}, "
             f"alpha {fusion.alpha}")
 
 

@@ -22,7 +22,8 @@ def write_sens(scan_dir: Path, out: Path, depth_shift: float = 1000.0, version: 
     """``out``: the exported frames of ``scan_dir`` as one ``.sens`` (JPEG bytes as exported, depth
     zlib-compressed); ``bad_pose``: frame whose pose is written as -inf (ScanNet has such frames)."""
     k = scan_dir / "intrinsic"
-    mats = [read_matrix(k / f"{n}.txt") for n in ("intrinsic_color", "extrinsic_color", "intrinsic_depth", "extrinsic_depth")]
+    mats = [read_matrix(k / f"{n}.txt")
+            for n in ("intrinsic_color", "extrinsic_color", "intrinsic_depth", "extrinsic_depth")]
     ids = exported_ids(scan_dir)
     depth0 = np.array(Image.open(scan_dir / "depth" / f"{ids[0]}.png"))
     color0 = Image.open(scan_dir / "color" / f"{ids[0]}.jpg")

@@ -164,7 +164,8 @@ def test_read_catalog_fields(tmp_path):
         ({"modelRotation": "2 0 0 0 2 0 0 0 2"}, r"item #2: field 'modelRotation#2' .* is not a rotation"),
         ({"elevation": "high"}, r"item #2: field 'elevation#2' = 'high' is not a number"),
         ({"doorOrWindow": "maybe"}, r"item #2: field 'doorOrWindow#2'"),
-        ({"model": "/models/missing.obj", "obj": None}, r"item #2: field 'model#2' = 'models/missing.obj' is not in the archive"),
+        ({"model": "/models/missing.obj", "obj": None},
+         r"item #2: field 'model#2' = 'models/missing.obj' is not in the archive"),
     ],
 )
 def test_read_catalog_corrupt_entry(tmp_path, bad, message):

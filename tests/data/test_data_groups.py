@@ -94,7 +94,8 @@ def test_collate_rows_sorted_and_corr_is_the_loss_contract(cache):
     # rows strictly sorted like a SparseTensor: constructing a checked one permutes nothing
     st = SparseTensor(batch.coords, batch.feats)
     assert st.input_order is None
-    assert torch.equal(batch.offsets, torch.tensor([0] + np.cumsum([len(m) for g in groups for m in g.members]).tolist()))
+    assert torch.equal(batch.offsets,
+                       torch.tensor([0] + np.cumsum([len(m) for g in groups for m in g.members]).tolist()))
     check_corr(batch.corr, batch.batch)  # the losses' validator
     rows = torch.nonzero(batch.corr >= 0).squeeze(1)
     assert rows.numel() == (~batch.row_complete).sum()  # subsets: every partial voxel matched

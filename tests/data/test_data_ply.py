@@ -66,7 +66,8 @@ def test_ply_ascii_write_roundtrip(tmp_path):
 def test_ply_binary_mixed_polygon_sizes(tmp_path):
     """Faces of different sizes take the row-by-row path; ply_mesh fan-triangulates them."""
     v = np.zeros(5, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
-    body = v.tobytes() + bytes([4]) + np.array([0, 1, 2, 3], "<i4").tobytes() + bytes([3]) + np.array([1, 2, 4], "<i4").tobytes()
+    body = (v.tobytes() + bytes([4]) + np.array([0, 1, 2, 3], "<i4").tobytes() + bytes([3]) +
+            np.array([1, 2, 4], "<i4").tobytes())
     hdr = (b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
            b"property float z\nelement face 2\nproperty list uchar int vertex_indices\nend_header\n")  # fmt: skip
     (tmp_path / "m.ply").write_bytes(hdr + body)
@@ -107,7 +108,8 @@ HEADER = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\
     (HEADER.replace("format ascii 1.0\n", ""), "no 'format' line"),
     (HEADER.replace("vertex 1", "vertex 2"), "element 'vertex' truncated"),
     (HEADER[:-2] + "zero\n", "element 'vertex' property 'x' is not numeric"),
-    (HEADER.replace("property float x", "property list uchar int x")[:-2] + "3 1\n", "element 'vertex' has a malformed row"),
+    (HEADER.replace("property float x", "property list uchar int x")[:-2] + "3 1\n",
+     "element 'vertex' has a malformed row"),
 ])  # fmt: skip
 def test_ply_bad_input_names_file_and_field(tmp_path, text, message):
     (tmp_path / "bad.ply").write_text(text)

@@ -117,7 +117,8 @@ def test_determinism_by_seed(tmp_path):
         assert fa[k].read_bytes() == fb[k].read_bytes(), k
     assert fa["mesh"].read_bytes() != fc["mesh"].read_bytes()
     for sub in ("depth/3.png", "color/3.jpg", "pose/3.txt", "label-filt/3.png"):
-        assert (tmp_path / "a/scans/scene0000_00" / sub).read_bytes() == (tmp_path / "b/scans/scene0000_00" / sub).read_bytes()
+        assert ((tmp_path / "a/scans/scene0000_00" / sub).read_bytes() ==
+                (tmp_path / "b/scans/scene0000_00" / sub).read_bytes())
     ca, cb = SceneCache(tmp_path / "a" / "cache"), SceneCache(tmp_path / "b" / "cache")
     for lv in (0.5, 1.0):
         for k, v in ca.partial("scene0000_00", lv).arrays().items():

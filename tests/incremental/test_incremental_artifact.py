@@ -218,7 +218,8 @@ def test_unreadable_json_and_safetensors(artifact):
     save_file({k: v for k, v in load_file(str(d / FILES["neighbour"])).items()
                if k != gamma and not k.endswith(".scale")}, str(d / FILES["neighbour"]))  # fmt: skip
     _rewrite_checksum(d, FILES["neighbour"])
-    with pytest.raises(ArtifactError, match=rf"layer '{gamma[:-6]}' needs weight, bias and gamma, has \['bias', 'weight'\]"):
+    with pytest.raises(ArtifactError,
+                       match=rf"layer '{gamma[:-6]}' needs weight, bias and gamma, has \['bias', 'weight'\]"):
         load(d)
     (d / FILES["config"]).write_text("{not json")
     _rewrite_checksum(d, FILES["config"])

@@ -23,7 +23,8 @@ def _max_err(net: IncrementalNet, model) -> dict[str, float]:
     coords, feats = net.scene()
     ref = full_forward(model, coords, feats)
     out = net.outputs()
-    return {k: (getattr(out, k) - ref[k]).abs().max().item() for k in ("features", "logits", "embedding", "uncertainty")}
+    return {k: (getattr(out, k) - ref[k]).abs().max().item()
+            for k in ("features", "logits", "embedding", "uncertainty")}
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-9), (torch.float32, 1e-4)])

@@ -228,6 +228,7 @@ def test_batchnorm_recalibration_is_the_average_over_the_inputs(tiny_cache_dir):
     assert torch.allclose(bn.running_mean, mean, atol=1e-6) and torch.allclose(bn.running_var, var, atol=1e-5)
     assert int(bn.num_batches_tracked) == 2
     before = [p.clone() for p in mod.parameters()]
-    recalibrate_batchnorm(mod.net, [b.sparse() for b in batches])  # statistics only: no parameter moves, the same result again
+    # statistics only: no parameter moves, the same result again
+    recalibrate_batchnorm(mod.net, [b.sparse() for b in batches])
     assert all(torch.equal(a, b) for a, b in zip(before, mod.parameters()))
     assert torch.allclose(bn.running_mean, mean, atol=1e-6)

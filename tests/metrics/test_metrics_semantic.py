@@ -47,7 +47,8 @@ def test_agrees_with_torchmetrics_on_present_classes():
     g = torch.Generator().manual_seed(0)
     target = torch.randint(0, 20, (5000,), generator=g)
     target[torch.rand(5000, generator=g) < 0.1] = -100
-    preds = torch.where(torch.rand(5000, generator=g) < 0.6, target.clamp_min(0), torch.randint(0, 20, (5000,), generator=g))
+    preds = torch.where(torch.rand(5000, generator=g) < 0.6, target.clamp_min(0),
+                        torch.randint(0, 20, (5000,), generator=g))
     ours = scores_from_confusion(confusion_matrix(preds, target, 20))["iou"]
     ref = multiclass_jaccard_index(preds, target, num_classes=20, average=None, ignore_index=-100)
     assert torch.allclose(ours.float(), ref, atol=1e-6)

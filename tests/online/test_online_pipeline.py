@@ -343,7 +343,8 @@ def test_voxel_scene_rows_are_stable_and_features_follow_changes():
     assert torch.allclose(f[1], torch.tensor([1.0, 1.0, 1.0, -0.2]))
     # ground truth is kept from a voxel's first appearance
     assert s.gt_semantic.tolist() == [1, 0, 2, 3] and s.gt_instance.tolist() == [0, 0, 5, 7]
-    assert s.rows_of_coords(torch.tensor([[0, 5, 5, 5], [3, 0, 2, 0], [0, 9, 9, 9]], dtype=torch.int32)).tolist() == [3, 2, -1]
+    assert s.rows_of_coords(torch.tensor([[0, 5, 5, 5], [3, 0, 2, 0], [0, 9, 9, 9]],
+                                         dtype=torch.int32)).tolist() == [3, 2, -1]
     assert np.allclose(s.centres[3], [0.25, 0.25, 0.25])
 
 

@@ -89,7 +89,8 @@ def test_every_method_in_one_run_writes_all_outputs(tmp_path):
         for key in ("ap", "ap50", "ap25", "ap_any", "ap50_any", "ap25_any"):
             assert key in m["metrics"]
         tag = label.replace("+", "_")
-        for kind, colors in (("semantic", lambda v: colorize(v["label"])), ("instance", lambda v: instance_colors(v["instance"]))):
+        for kind, colors in (("semantic", lambda v: colorize(v["label"])),
+                             ("instance", lambda v: instance_colors(v["instance"]))):
             v = read_ply(out / "ply" / tag / f"{SCENE}_{kind}.ply").elements["vertex"]
             assert len(v["x"]) == m["sequences"][0]["memory"][-1]["voxels"]
             rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
@@ -399,7 +400,8 @@ def test_ablation_writes_results_with_all_tables(tmp_path):
     for label, name, sel in (("frustum", "w/o INS-Conv (frustum)", "-"),
                              ("ins_np", "INS-Conv + neighbor prop. (ins_np)", "paper"),
                              ("ins_np (our selection)", "INS-Conv + neighbor prop. (ins_np)", "ours"),
-                             ("exact", "full propagation (exact)", "-"), ("full", "full forward every frame (full)", "-")):
+                             ("exact", "full propagation (exact)", "-"),
+                             ("full", "full forward every frame (full)", "-")):
         m = runs[label]["metrics"]
         assert table4[(name, sel)] == [fmt(m[k]) for k in ("miou", "ap50", "ap", "ap25")], label
     t = runs["ins_np+unc"]["timing"]
@@ -432,7 +434,8 @@ def test_ablation_over_seeds_gives_mean_and_spread_and_paired_claims(tmp_path):
     common = ["mode=ablation", f"online.ablation.results={results}", *paper_selection]
     with pytest.raises(ValueError, match="no_consistency network is the same for two seeds"):
         run(_cfg(root, tmp_path / "bad", ["full"], *common, "online.ablation.seeds=[1,2]",
-                 f"artifact={tmp_path}/main_s${{seed}}", f"online.ablation.no_consistency.artifact={tmp_path}/nocons_s1"))
+                 f"artifact={tmp_path}/main_s${{seed}}",
+                 f"online.ablation.no_consistency.artifact={tmp_path}/nocons_s1"))
     summary = run(_cfg(root, tmp_path / "out", ["full"], *common, "online.ablation.seeds=[1,2,3]",
                        f"artifact={tmp_path}/main_s${{seed}}",
                        f"online.ablation.no_consistency.artifact={tmp_path}/nocons_s${{seed}}"))
@@ -530,7 +533,8 @@ def test_a_sens_only_scan_runs_online_like_its_exported_frames(tmp_path):
     assert res["sens"]["timing"]["frames"] == res["exported"]["timing"]["frames"] == 4
     for key in ("miou", "macc", "oacc", "ap50"):
         assert res["sens"]["metrics"][key] == pytest.approx(res["exported"]["metrics"][key], abs=0.5), key
-    assert res["sens"]["sequences"][0]["memory"][-1]["voxels"] == res["exported"]["sequences"][0]["memory"][-1]["voxels"]
+    assert (res["sens"]["sequences"][0]["memory"][-1]["voxels"] ==
+            res["exported"]["sequences"][0]["memory"][-1]["voxels"])
 
 
 def test_a_training_model_config_gives_random_weights_online(tmp_path):

@@ -70,13 +70,15 @@ def test_trainer_kinds(tmp_path):
     assert ddp.strategy == "ddp" and ddp.sync_batchnorm is True
 
 
-@pytest.mark.skipif(find_spec("hydra_plugins.hydra_optuna_sweeper") is None, reason="hydra-optuna-sweeper not installed")
+@pytest.mark.skipif(find_spec("hydra_plugins.hydra_optuna_sweeper") is None,
+                    reason="hydra-optuna-sweeper not installed")
 def test_optuna_search_config(tmp_path):
     cfg = compose_train(_base(tmp_path) + ["hparams_search=optuna"])
     assert cfg.hydra.sweeper.direction == "maximize" and "model.optimizer.lr" in cfg.hydra.sweeper.params
 
 
-@pytest.mark.skipif(find_spec("hydra_plugins.hydra_submitit_launcher") is None, reason="hydra-submitit-launcher not installed")
+@pytest.mark.skipif(find_spec("hydra_plugins.hydra_submitit_launcher") is None,
+                    reason="hydra-submitit-launcher not installed")
 def test_slurm_launcher_config(tmp_path):
     cfg = compose_train(_base(tmp_path) + ["hydra/launcher=slurm", "hydra.launcher.partition=gpu"])
     assert cfg.hydra.launcher._target_.endswith("SlurmLauncher") and cfg.hydra.launcher.partition == "gpu"

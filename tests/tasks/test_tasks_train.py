@@ -80,7 +80,8 @@ def test_train_then_eval(tiny_cache_dir, tmp_path):
 def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_path):
     _, ref = _run(tmp_path, tiny_cache_dir, "trainer.max_epochs=3", "validate_best=false", name="ref")
     crash = ["trainer.max_epochs=3", "validate_best=false",
-             "+callbacks.crash._target_=trainkit.CrashAt", "+callbacks.crash.epoch=2", "+callbacks.crash.batch=1"]  # fmt: skip
+             "+callbacks.crash._target_=trainkit.CrashAt", "+callbacks.crash.epoch=2",
+             "+callbacks.crash.batch=1"]  # fmt: skip
     with pytest.raises(Crash):
         _run(tmp_path, tiny_cache_dir, *crash, name="resumed")
     out = tmp_path / "resumed" / "run"
@@ -130,7 +131,8 @@ def test_multirun_two_jobs_return_their_metric(tiny_cache_dir, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(find_spec("hydra_plugins.hydra_optuna_sweeper") is None, reason="hydra-optuna-sweeper not installed")
+@pytest.mark.skipif(find_spec("hydra_plugins.hydra_optuna_sweeper") is None,
+                    reason="hydra-optuna-sweeper not installed")
 def test_optuna_sweep(tiny_cache_dir, tmp_path):
     _multirun(tmp_path, tiny_cache_dir, "hparams_search=optuna", "hydra.sweeper.n_trials=2",
          "hydra.sweeper.sampler.n_startup_trials=2", "trainer.max_epochs=1", "validate_best=false")  # fmt: skip
@@ -142,7 +144,8 @@ def test_optuna_sweep(tiny_cache_dir, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(find_spec("hydra_plugins.hydra_submitit_launcher") is None, reason="hydra-submitit-launcher not installed")
+@pytest.mark.skipif(find_spec("hydra_plugins.hydra_submitit_launcher") is None,
+                    reason="hydra-submitit-launcher not installed")
 def test_submitit_local_launcher(tiny_cache_dir, tmp_path):
     """The SLURM launcher's local twin runs the same jobs (as submitit subprocesses)."""
     _multirun(tmp_path, tiny_cache_dir, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10",

@@ -415,7 +415,8 @@ class ScanNetFrames(FrameSequence):
             sem = nyu40_to_scannet20(_check_nyu40(lab, lpath, "label"))
             ipath = self.dir / "instance-filt" / f"{fid}.png"
             if ipath.is_file():
-                inst = resize_image(read_image(ipath, "instance").astype(np.int64), self.width, self.height, Image.NEAREST)
+                inst = resize_image(read_image(ipath, "instance").astype(np.int64), self.width, self.height,
+                                    Image.NEAREST)
                 inst = np.where(np.isin(sem, THING_CLASSES), inst, 0)
         return check_frame(Frame(color, depth, sem, inst), self.width, self.height, str(dpath))
 

@@ -230,7 +230,8 @@ def write_scannet_frames(
         check_frame(fr, width, height, where)
         Image.fromarray(fr.color).save(d / "color" / f"{i}.jpg", quality=jpeg_quality)
         dm = np.where(np.isfinite(fr.depth), fr.depth, 0) * depth_shift
-        Image.fromarray(np.clip(np.rint(dm), 0, 65535).astype(np.uint16)).save(d / "depth" / f"{i}.png", compress_level=1)
+        Image.fromarray(np.clip(np.rint(dm), 0, 65535).astype(np.uint16)).save(
+            d / "depth" / f"{i}.png", compress_level=1)
         write_matrix(d / "pose" / f"{i}.txt", pose)
         if fr.semantic is not None:
             (d / "label-filt").mkdir(exist_ok=True)

@@ -6,7 +6,8 @@ size shares one grid: a partial scene (any frame prefix) matches the complete on
 coordinate. A voxel joins the reconstructed surface the first time the surface, as its TSDF
 and TSDF gradient estimate it, passes through the voxel's cube (the voxels a ground-truth
 voxelization rounds surface points to), and stays in it afterwards (the set only grows, as the
-input of an incremental network does); its features (colour, tsdf, weight) keep being updated. Each `integrate` call returns the frame's change set: new surface voxels plus
+input of an incremental network does); its features (colour, tsdf, weight) keep being updated.
+Each `integrate` call returns the frame's change set: new surface voxels plus
 old ones whose colour or tsdf moved beyond a threshold since they were last reported. Only the
 blocks the frame touches are examined, so the per-frame cost is proportional to the frustum,
 not to the scene. Labels are transferred once per voxel from a ground-truth mesh.

@@ -72,7 +72,8 @@ class SyntheticConfig:
 
     num_train / num_val: rooms per split (scene k uses seed `seed + k`, room type cycling
     through `room_types`). extra_train: training rooms numbered after the validation rooms, so a
-    larger set holds the smaller one's rooms, its validation rooms included, unchanged. frames: frames per room; width x height: image size (pixels).
+    larger set holds the smaller one's rooms, its validation rooms included, unchanged. frames:
+    frames per room; width x height: image size (pixels).
     noise: render with `SensorNoise()` (depth noise / dropout, small pose noise). voxel_size,
     levels, recon: cache parameters (see `CacheParams`). room_size / max_objects / use_catalog /
     catalog_paths: passed to the room generator (None = its defaults). frame_labels: write

@@ -320,7 +320,8 @@ class _Generator:
                     if alt and (i + j) % 2:
                         col = hsv_color(h, s * 0.5, v * 0.7)
                     else:
-                        col = hsv_color(h + rng.normal(0, 0.005), s * rng.uniform(0.9, 1.1), v * rng.uniform(0.92, 1.06))
+                        col = hsv_color(h + rng.normal(0, 0.005), s * rng.uniform(0.9, 1.1),
+                                        v * rng.uniform(0.92, 1.06))
                     self.mb.quad((xs[i], ys[j], 0), (xs[i + 1], ys[j], 0), (xs[i + 1], ys[j + 1], 0),
                                  (xs[i], ys[j + 1], 0), (0, 0, 1), col, FLOOR)
 
@@ -481,7 +482,8 @@ class _Generator:
                 self.mb.quad(P(o.s1, o.z0), P(o.s1, o.z1), P(o.s1, o.z1, -t), P(o.s1, o.z0, -t), -u3, col, WALL)
                 self.mb.quad(P(o.s0, o.z1), P(o.s1, o.z1), P(o.s1, o.z1, -t), P(o.s0, o.z1, -t), (0, 0, -1), col, WALL)
                 if o.z0 > 0:
-                    self.mb.quad(P(o.s0, o.z0), P(o.s1, o.z0), P(o.s1, o.z0, -t), P(o.s0, o.z0, -t), (0, 0, 1), col, WALL)
+                    self.mb.quad(P(o.s0, o.z0), P(o.s1, o.z0), P(o.s1, o.z0, -t), P(o.s0, o.z0, -t), (0, 0, 1),
+                                 col, WALL)
                 else:  # door threshold: the floor continues through the wall (seen under the leaf)
                     self.mb.quad(P(o.s0, 0), P(o.s1, 0), P(o.s1, 0, -t - 0.3), P(o.s0, 0, -t - 0.3), (0, 0, 1),
                                  self.floor_rgb, FLOOR)
@@ -632,7 +634,8 @@ class _Generator:
         stoves = self.catalog.select("otherfurniture", names="large stove|cooker|oven|propane stove|washing machine")
         stoves = [it for it in stoves if it.height < 1.0]
         fridges = self.catalog.select("refrigerator", names="refrigerator|large fridge|fridge")
-        uppers = self.catalog.select("cabinet", names="upper cabinet|small upper cabinet|glass door cabinet|upper shelves cabinet")
+        uppers = self.catalog.select(
+            "cabinet", names="upper cabinet|small upper cabinet|glass door cabinet|upper shelves cabinet")
         if not base:
             return
         walls = sorted(self.walls, key=lambda w: -w.length)
@@ -706,7 +709,8 @@ class _Generator:
             return
         obj = self._register(class_index("counter"), "procedural:counter", box, "counter_top")
         v, f = box_mesh((-(s1 - s0) / 2, -depth / 2, 0), ((s1 - s0) / 2, depth / 2, th - 1e-4))
-        self.mb.add(place_local(v, box.center, box.yaw, box.z0), f, _top_color(col, self.rng), obj.label, obj.instance_id)
+        self.mb.add(place_local(v, box.center, box.yaw, box.z0), f, _top_color(col, self.rng), obj.label,
+                    obj.instance_id)
 
     def classroom_rows(self) -> None:
         rng = self.rng
@@ -814,7 +818,8 @@ class _Generator:
         for i in range(nx):
             for j in range(nz):
                 col = hsv_color(hue + rng.normal(0, 0.15), rng.uniform(0.2, 0.9), rng.uniform(0.3, 1.0))
-                q = np.array([[xs[i], y, zs[j]], [xs[i + 1], y, zs[j]], [xs[i + 1], y, zs[j + 1]], [xs[i], y, zs[j + 1]]])
+                q = np.array([[xs[i], y, zs[j]], [xs[i + 1], y, zs[j]], [xs[i + 1], y, zs[j + 1]],
+                              [xs[i], y, zs[j + 1]]])
                 qw = place_local(q, box.center, box.yaw, box.z0)
                 nrm = np.append(r @ np.array([0.0, -1.0]), 0.0)
                 self.mb.quad(*qw, nrm, col, obj.label, obj.instance_id)

@@ -97,7 +97,8 @@ def collate_groups(groups: Sequence[Group]) -> GroupBatch:
         for k, m in enumerate(group.members):
             n = len(m)
             if m.feats.shape[1] != c:
-                raise ValueError(f"collate_groups: group {group.name!r} has {m.feats.shape[1]} feature channels, expected {c}")
+                raise ValueError(f"collate_groups: group {group.name!r} has {m.feats.shape[1]} feature channels, "
+                                 f"expected {c}")
             coords.append(np.concatenate([np.full((n, 1), b, np.int32), m.grid.astype(np.int32)], 1))
             feats.append(m.feats)
             sem.append(m.semantic)

@@ -69,7 +69,8 @@ class CompletenessSampler:
 
     def __post_init__(self) -> None:
         if self.distribution not in ("uniform", "beta", "choice"):
-            raise ValueError(f"completeness: field 'distribution' must be uniform|beta|choice, got {self.distribution!r}")
+            raise ValueError("completeness: field 'distribution' must be uniform|beta|choice, "
+                             f"got {self.distribution!r}")
         if self.distribution == "choice":
             if not self.levels:
                 raise ValueError("completeness: field 'levels' is empty for distribution 'choice'")
