@@ -30,6 +30,7 @@ from benchkit.floors import gemm_rate, read_bandwidth
 from benchkit.online_room import add_bench_arguments, bench_networks, bench_sequence, build
 
 import insconv.incremental.layers as layers
+import insconv.sparse.table_conv as table_conv
 from insconv.online.runner import parse_method
 
 OP_GROUPS = {
@@ -99,8 +100,8 @@ class LayerTimers:
         return self
 
     def _add_work(self, level: int, z: torch.Tensor, weight, tables: list[torch.Tensor]) -> None:
-        w = weight.weight if isinstance(weight, layers.ConvWeight) else weight
-        n_pairs, n_offsets = layers._pair_counts(tables)
+        w = weight.weight if isinstance(weight, table_conv.ConvWeight) else weight
+        n_pairs, n_offsets = table_conv._pair_counts(tables)
         flops = 2.0 * n_pairs * w.shape[1] * w.shape[2]
         nbytes = float(n_offsets) * w.shape[1] * w.shape[2] * z.element_size()
         rate, bandwidth = self._count
