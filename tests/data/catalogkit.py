@@ -8,7 +8,7 @@ import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from insconv.data.synth.furniture import PROPERTIES_NAME
+from insconv.data.synth.catalog import PROPERTIES_NAME
 
 
 def write_catalog(path: str | os.PathLike, items: Sequence[dict], extra_files: dict[str, bytes] | None = None) -> Path:

@@ -24,13 +24,8 @@ from insconv.data.labels import (
     scannet20_to_nyu40,
 )
 from insconv.data.synth import furniture as fu
-from insconv.data.synth.furniture import (
-    FurnitureCatalog,
-    load_mapping,
-    map_item,
-    parse_properties,
-    read_catalog,
-)
+from insconv.data.synth.catalog import default_catalog_paths, load_mapping, map_item, parse_properties, read_catalog
+from insconv.data.synth.furniture import FurnitureCatalog
 
 
 def box_obj(lo, hi, material: str | None = None, bump: str | None = None) -> str:
@@ -347,7 +342,7 @@ def test_mapping_table_is_valid_and_bad_tables_fail(tmp_path):
         load_mapping(bad)
 
 
-@pytest.mark.skipif(not fu.default_catalog_paths(), reason="sweethome3d-furniture not installed")
+@pytest.mark.skipif(not default_catalog_paths(), reason="sweethome3d-furniture not installed")
 def test_system_catalogs_map_every_item_and_cover_the_classes():
     cat = FurnitureCatalog.load(cache_dir=None)
     assert len(cat) > 700

@@ -7,7 +7,7 @@ import pytest
 from data.catalogkit import write_catalog
 
 from insconv.data.labels import IGNORE_INDEX, SCANNET20_CLASSES, THING_CLASSES, class_index
-from insconv.data.synth import furniture as fu
+from insconv.data.synth.catalog import default_catalog_paths
 from insconv.data.synth.furniture import FurnitureCatalog
 from insconv.data.synth.geometry import (
     OrientedBox,
@@ -216,7 +216,7 @@ def test_polygon_containment_l_shape():
     assert not box_inside_polygon(OrientedBox(np.array([3.8, 1.0]), np.array([0.5, 0.5]), 0.0, 0, 1), l_poly)
 
 
-@pytest.mark.skipif(not fu.default_catalog_paths(), reason="sweethome3d-furniture not installed")
+@pytest.mark.skipif(not default_catalog_paths(), reason="sweethome3d-furniture not installed")
 def test_real_catalog_rooms(tmp_path):
     cat = FurnitureCatalog.load(cache_dir=tmp_path / "cache")
     for seed, rt in ((0, "bathroom"), (1, "kitchen")):

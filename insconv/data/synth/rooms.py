@@ -26,7 +26,9 @@ import numpy as np
 from scipy import ndimage
 
 from insconv.data.labels import IGNORE_INDEX, class_index
-from insconv.data.synth.furniture import CatalogItem, FurnitureCatalog, hsv_color, jitter_colors
+from insconv.data.synth.catalog import CatalogItem
+from insconv.data.synth.colors import hsv_color, jitter_colors
+from insconv.data.synth.furniture import FurnitureCatalog
 from insconv.data.synth.geometry import (
     OrientedBox,
     box_inside_polygon,
