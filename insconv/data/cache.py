@@ -34,13 +34,9 @@ import numpy as np
 from tqdm import tqdm
 
 from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES
-from insconv.data.recon.tsdf import (
-    ReconstructionConfig,
-    ReconstructionResult,
-    pack_grid,
-    reconstruct_sequence,
-)
+from insconv.data.recon.tsdf import ReconstructionConfig, ReconstructionResult, reconstruct_sequence
 from insconv.data.scene import FrameSequence, Scene
+from insconv.sparse.coords import pack_grid
 
 CACHE_VERSION = 2  # bump when the cache layout or the reconstruction changes
 META = "meta.json"

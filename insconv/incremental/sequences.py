@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from insconv.sparse.coords import pack_keys, unpack_keys
+from insconv.sparse.coords import pack_grid, pack_keys, unpack_keys
 
 
 @dataclass
@@ -270,8 +270,7 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
         col = np.concatenate([cs.colors for cs in pending])
         tsdf = np.concatenate([cs.tsdf for cs in pending])
         new = np.concatenate([cs.is_new for cs in pending])
-        g = grid.astype(np.int64) + (1 << 20)
-        keys = (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+        keys = pack_grid(grid)
         _, last = np.unique(keys[::-1], return_index=True)  # the latest entry of each voxel
         last = keys.shape[0] - 1 - last
         _, inverse = np.unique(keys, return_inverse=True)

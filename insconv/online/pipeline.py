@@ -64,6 +64,7 @@ from insconv.online.selection import (
 from insconv.online.semantic_fusion import SemanticFusion
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
 from insconv.online.voxels import GrowArray, VoxelScene
+from insconv.sparse.coords import pack_grid
 
 METHODS = ("full", "frustum", "blocks", "ins", "ins_np", "exact")
 STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
@@ -451,8 +452,7 @@ class OnlinePipeline:
 
     # ---------------------------------------------------------------- methods
     def _block_key(self, grid: np.ndarray) -> np.ndarray:
-        b = np.floor_divide(grid.astype(np.int64), self.config.block_size) + (1 << 20)
-        return (b[:, 0] << 42) | (b[:, 1] << 21) | b[:, 2]
+        return pack_grid(np.floor_divide(grid.astype(np.int64), self.config.block_size))
 
     def _select(self, changed: Tensor, frame_blocks: np.ndarray, intrinsic, pose, w: int, h: int):
         """Network input ``(rows [M], coords [M, 4], feats [M, C], Selection | None)``."""
@@ -467,8 +467,7 @@ class OnlinePipeline:
             rows = torch.nonzero(inside).squeeze(1)
         elif cfg.method == "blocks":
             touched = _touched_blocks(frame_blocks, rc.block_resolution, cfg.block_size)
-            b = touched + (1 << 20)
-            tkeys = (b[:, 0] << 42) | (b[:, 1] << 21) | b[:, 2]
+            tkeys = pack_grid(touched)
             rows = torch.from_numpy(np.flatnonzero(np.isin(self._block_keys.view, tkeys)))
             if changed.numel():
                 rows = torch.unique(torch.cat([rows, changed]))

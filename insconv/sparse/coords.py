@@ -1,18 +1,23 @@
-"""Coordinate validation, packing of (batch, x, y, z) into sortable int64 keys, and lookup.
+"""Coordinate validation, packing of coordinates into sortable int64 keys, and lookup.
 
 Coordinates are int32 ``[N, 4]`` rows ``(batch, x, y, z)`` in voxel units of their level.
 A key packs a row into one int64 so that sorting keys sorts rows lexicographically;
-neighbour queries never cross the batch column.
+neighbour queries never cross the batch column. Unbatched grids (a reconstruction's voxels,
+blocks of voxels: numpy ``[N, 3]``) pack into 21 bits per axis instead (:func:`pack_grid`),
+the range a growing reconstruction needs.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
 SPATIAL_BITS = 16
 SPATIAL_OFFSET = 1 << (SPATIAL_BITS - 1)  # x, y, z must lie in [-32768, 32767]
 MAX_BATCH = 1 << 15
+GRID_BITS = 21
+GRID_OFFSET = 1 << (GRID_BITS - 1)  # unbatched grid coordinates must lie in [-2^20, 2^20)
 DENSE_GRID_MAX_CELLS = 1 << 25  # 128 MiB of int32: above this, lookups use binary search
 
 
@@ -185,3 +190,18 @@ class CoordIndex:
         for d in range(1, 4):
             flat += (b[:, d].to(self._flat_dtype) - lo[d]) * st[d]
         return flat
+
+
+
+def pack_grid(grid: np.ndarray) -> np.ndarray:
+    """int ``[N, 3]`` unbatched grid coordinates -> int64 ``[N]`` keys whose order is
+    lexicographic (x, y, z)."""
+    g = grid.astype(np.int64) + GRID_OFFSET
+    return (g[:, 0] << (2 * GRID_BITS)) | (g[:, 1] << GRID_BITS) | g[:, 2]
+
+
+def unpack_grid(keys: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pack_grid`: int64 ``[N]`` -> int32 ``[N, 3]``."""
+    m = (1 << GRID_BITS) - 1
+    g = np.stack([(keys >> (2 * GRID_BITS)) & m, (keys >> GRID_BITS) & m, keys & m], axis=1) - GRID_OFFSET
+    return g.astype(np.int32)

@@ -22,7 +22,7 @@ from insconv.data.cache import (
 )
 from insconv.data.datasets.scannet import read_scannet_mesh, scan_files
 from insconv.data.datasets.scannet_prepare import preprocess_scannet, preprocess_scannet_scan
-from insconv.data.recon.tsdf import pack_grid
+from insconv.sparse.coords import pack_grid
 
 PARAMS = CacheParams(voxel_size=0.05, levels=(0.25, 0.5))
 

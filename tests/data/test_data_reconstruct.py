@@ -21,13 +21,12 @@ from insconv.data.recon.tsdf import (
     TSDFReconstructor,
     grid_coverage,
     is_subset,
-    pack_grid,
     prefix_lengths,
     reconstruct_sequence,
-    unpack_grid,
     visible_surface_voxels,
     voxelize_points,
 )
+from insconv.sparse.coords import pack_grid, unpack_grid
 
 
 @pytest.fixture(scope="module")

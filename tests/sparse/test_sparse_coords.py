@@ -1,5 +1,6 @@
 """Coordinate keys and CoordIndex: the dense-grid and binary-search paths agree."""
 
+import numpy as np
 import pytest
 import torch
 from sparse.sparsekit import DEVICES, random_coords
@@ -13,6 +14,7 @@ from insconv.sparse import (
     submanifold_map,
     unpack_keys,
 )
+from insconv.sparse.coords import GRID_OFFSET, pack_grid, unpack_grid
 from insconv.sparse.kernel_map import kernel_offsets
 
 
@@ -94,3 +96,14 @@ def test_check_coords_returns_contiguous_int32():
     c = torch.tensor([[0, 1, 2, 3], [1, -4, 5, 6]], dtype=torch.int64).t().contiguous().t()
     out = check_coords(c)
     assert out.dtype == torch.int32 and out.is_contiguous() and out.tolist() == c.tolist()
+
+
+def test_grid_keys_round_trip_and_sort_lexicographically():
+    rng = np.random.default_rng(0)
+    lo, hi = -GRID_OFFSET, GRID_OFFSET
+    grid = rng.integers(lo, hi, size=(2000, 3)).astype(np.int64)
+    grid[:4] = [[lo, lo, lo], [hi - 1, hi - 1, hi - 1], [0, 0, 0], [-1, 0, 1]]
+    keys = pack_grid(grid)
+    np.testing.assert_array_equal(unpack_grid(keys), grid)
+    assert unpack_grid(keys).dtype == np.int32
+    np.testing.assert_array_equal(np.argsort(keys, kind="stable"), np.lexsort(grid.T[::-1]))

@@ -33,6 +33,7 @@ from insconv.data.scene import (
     check_pose,
     frame_label,
 )
+from insconv.sparse.coords import pack_grid, unpack_grid
 
 
 def _open3d():
@@ -41,22 +42,6 @@ def _open3d():
     import open3d as o3d  # heavy optional import, on first use
 
     return o3d, o3d.core
-
-
-_OFF = 1 << 20  # grid coordinates must lie in [-2^20, 2^20) for key packing
-
-
-def pack_grid(grid: np.ndarray) -> np.ndarray:
-    """int32 [N,3] voxel coordinates -> int64 [N] keys whose order is lexicographic (x, y, z)."""
-    g = grid.astype(np.int64) + _OFF
-    return (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
-
-
-def unpack_grid(keys: np.ndarray) -> np.ndarray:
-    """Inverse of `pack_grid`: int64 [N] -> int32 [N,3]."""
-    m = (1 << 21) - 1
-    g = np.stack([(keys >> 42) & m, (keys >> 21) & m, keys & m], axis=1) - _OFF
-    return g.astype(np.int32)
 
 
 def voxelize_points(points: np.ndarray, voxel_size: float) -> np.ndarray:
