@@ -33,13 +33,13 @@ import torch
 from benchkit.online_room import add_bench_arguments, bench_sequence, build
 
 from insconv.data.scene import InMemorySequence
+from insconv.online.evaluation import evaluate_prediction
 from insconv.online.pipeline import (
     JOINT_STAGES,
     STAGES,
     OnlinePipeline,
     ScenePrediction,
 )
-from insconv.online.runner import evaluate_prediction
 
 
 def full_prediction(pipe: OnlinePipeline, out, order, clusters) -> ScenePrediction:

@@ -38,6 +38,7 @@ import torch
 from insconv.json_io import write_json
 from insconv.online.instance_fusion import PAPER_FUSION
 from insconv.online.pipeline import OnlinePipeline
+from insconv.online.records import timing_summary
 from insconv.online.report import (
     TIMING_HEADERS,
     Spread,
@@ -46,15 +47,7 @@ from insconv.online.report import (
     plot_timing_bars,
     timing_rows,
 )
-from insconv.online.runner import (
-    MethodRun,
-    RunSettings,
-    SceneSource,
-    SequenceInput,
-    parse_method,
-    run_methods,
-    timing_summary,
-)
+from insconv.online.runner import MethodRun, RunSettings, SceneSource, SequenceInput, parse_method, run_methods
 
 log = logging.getLogger(__name__)
 

@@ -1,12 +1,12 @@
-"""Run the online pipeline over RGB-D sequences and evaluate it (no Hydra, no Lightning).
+"""Run the online pipeline over RGB-D sequences (no Hydra, no Lightning).
 
 :func:`run_sequence` feeds one sequence frame by frame through an
 :class:`~insconv.online.pipeline.OnlinePipeline`: a frame that cannot be read (missing or
 corrupt file, non-finite or non-rigid pose) or has no valid depth is skipped with a
 :class:`SkippedFrameWarning` naming it and counted. Per-frame metrics (every ``eval_every``
-frames), drift around refreshes, stage timings, input sizes and state memory are recorded;
-the final scene is evaluated at the end. :class:`SceneEvaluator` accumulates scenes for
-data-set level numbers (mIoU / mAcc / per-class IoU from one confusion matrix, ScanNet AP).
+frames), drift around refreshes, stage timings, input sizes and state memory are recorded
+(:mod:`insconv.online.records`); the final scene is evaluated at the end
+(:mod:`insconv.online.evaluation`). :func:`run_methods` runs several methods interleaved.
 
 Sequences come from a ScanNet v2 layout root (real ScanNet or our synthetic rooms written in
 that layout) via :func:`dataset_sequences`, as :class:`SceneSource` entries read when their turn
@@ -17,34 +17,27 @@ mesh at a time).
 
 from __future__ import annotations
 
-import math
-import os
 import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from insconv.data.datasets.scannet import ScanNetDataset
-from insconv.data.labels import NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
 from insconv.data.recon.tsdf import check_frame_input
 from insconv.data.scene import FrameSequence, SkippedFrameWarning, frame_label
-from insconv.metrics.instance_ap import BENCHMARK_MIN_REGION_VERTICES, InstanceAPEvaluator
-from insconv.metrics.semantic import confusion_matrix, scores_from_confusion
-from insconv.metrics.submission import write_instance_submission, write_semantic_submission
+from insconv.metrics.instance_ap import BENCHMARK_MIN_REGION_VERTICES
+from insconv.online.evaluation import CURVE_SCALARS, SceneEvaluator, evaluate_prediction, mean_defined
 from insconv.online.pipeline import (
     METHODS,
-    STAGES,
     FrameRecord,
     OnlinePipeline,
-    ScenePrediction,
 )
+from insconv.online.records import SequenceResult, rss_bytes, save_frame_prediction, timing_summary
 
 
 class SkippedSceneWarning(UserWarning):
@@ -131,98 +124,6 @@ def load_sequence(item: SequenceInput | SceneSource) -> SequenceInput:
     return item.load() if isinstance(item, SceneSource) else item
 
 
-# ---------------------------------------------------------------------------------- metrics
-def _nan_to_none(x: float) -> float | None:
-    return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
-
-
-class SceneEvaluator:
-    """Semantic and instance metrics over one or more predicted scenes, on their voxels
-    (:meth:`add`) or on their scan meshes' vertices (:meth:`add_on_vertices`, the ScanNet
-    benchmark's protocol with ``min_region_size`` :data:`BENCHMARK_MIN_REGION_VERTICES`).
-
-    Args:
-        num_classes: semantic classes (ScanNet-20).
-        min_region_size: smallest evaluated instance, in the points scored (ScanNet: 100 mesh
-            vertices; voxels at 5 cm are much coarser).
-        class_names: names by class id.
-    """
-
-    def __init__(self, num_classes: int = NUM_CLASSES, min_region_size: int = 10,
-                 class_names: Sequence[str] = SCANNET20_CLASSES) -> None:
-        self.num_classes = num_classes
-        self.class_names = list(class_names)
-        self.confmat = torch.zeros(num_classes, num_classes, dtype=torch.int64)
-        self.ap = InstanceAPEvaluator(
-            thing_classes=THING_CLASSES, min_region_size=min_region_size, class_names=self.class_names
-        )
-        # class-agnostic: every thing class counts as one, so masks are scored apart from labels
-        self.ap_any = InstanceAPEvaluator(thing_classes=THING_CLASSES[:1], min_region_size=min_region_size)
-
-    def add(self, pred: ScenePrediction) -> None:
-        """Add one scene's predictions (``pred.semantic`` / ``pred.instance`` over its voxels)."""
-        self._add(pred.semantic, pred.gt_semantic, pred.gt_instance, pred.instance_masks(), pred.instance_labels,
-                  pred.instance_scores)  # fmt: skip
-
-    def add_on_vertices(self, pred: ScenePrediction, vertices: np.ndarray, gt_semantic: np.ndarray,
-                        gt_instance: np.ndarray, voxel_size: float) -> None:  # fmt: skip
-        """Add one scene's predictions transferred to its mesh vertices ``[V, 3]`` (nearest voxel
-        centre, as the submission export writes them: every vertex, observed or not, carries a
-        label) against the vertices' ground truth ``gt_semantic`` / ``gt_instance`` ``[V]``."""
-        sem, masks, labels, scores = prediction_on_vertices(pred, vertices, voxel_size)
-        self._add(sem, np.asarray(gt_semantic, np.int64), np.asarray(gt_instance, np.int64), masks, labels, scores)
-
-    def _add(self, semantic: np.ndarray, gt_semantic: np.ndarray, gt_instance: np.ndarray, masks: np.ndarray,
-             labels: np.ndarray, scores: np.ndarray) -> None:  # fmt: skip
-        self.confmat += confusion_matrix(torch.from_numpy(semantic), torch.from_numpy(gt_semantic), self.num_classes)
-        self.ap.add_scene(gt_semantic, gt_instance, masks, labels, scores)
-        gt_any, pred_any = (np.where(np.isin(lab, THING_CLASSES), THING_CLASSES[0], lab)
-                            for lab in (gt_semantic, labels))
-        self.ap_any.add_scene(gt_any, gt_instance, masks, pred_any, scores)
-
-    def compute(self) -> dict[str, Any]:
-        """``miou``, ``macc``, ``oacc``, ``ap``, ``ap50``, ``ap25``, their class-agnostic
-        ``ap_any``, ``ap50_any``, ``ap25_any`` (every thing class as one: mask quality apart
-        from labels) (percent, None when undefined), ``iou`` / ``acc`` / ``ap_per_class``:
-        {class name: percent or None}."""
-        s = scores_from_confusion(self.confmat)
-        a = self.ap.compute()
-        a_any = self.ap_any.compute()
-        pct = lambda v: _nan_to_none(100.0 * float(v))  # noqa: E731
-        return {
-            "miou": pct(s["miou"]),
-            "macc": pct(s["macc"]),
-            "oacc": pct(s["oacc"]),
-            "ap": pct(a["ap"]),
-            "ap50": pct(a["ap50"]),
-            "ap25": pct(a["ap25"]),
-            "ap_any": pct(a_any["ap"]),
-            "ap50_any": pct(a_any["ap50"]),
-            "ap25_any": pct(a_any["ap25"]),
-            "iou": {n: pct(v) for n, v in zip(self.class_names, s["iou"].tolist())},
-            "acc": {n: pct(v) for n, v in zip(self.class_names, s["acc"].tolist())},
-            "ap_per_class": {v["name"]: {k: pct(v[k]) for k in ("ap", "ap50", "ap25")}
-                             for v in a["per_class"].values()},
-        }
-
-
-CURVE_SCALARS = ("miou", "macc", "ap", "ap50", "ap25")
-"""Scalar metrics of a per-frame curve point (each point also has the per-class ``iou``)."""
-
-
-def _mean_defined(values: Iterable[float | None]) -> float | None:
-    """Mean of the values that are not None (None when there are none)."""
-    vals = [v for v in values if v is not None]
-    return float(np.mean(vals)) if vals else None
-
-
-def evaluate_prediction(pred: ScenePrediction, min_region_size: int = 10) -> dict[str, Any]:
-    """Metrics of one scene (see :meth:`SceneEvaluator.compute`)."""
-    ev = SceneEvaluator(min_region_size=min_region_size)
-    ev.add(pred)
-    return ev.compute()
-
-
 # ----------------------------------------------------------------------------------- running
 @dataclass
 class RunSettings:
@@ -240,93 +141,6 @@ class RunSettings:
     progress: bool = True
     min_region_size: int = 10
     out_dir: Path | None = None
-
-
-@dataclass
-class SequenceResult:
-    """Everything recorded for one sequence."""
-
-    name: str
-    method: str
-    frames_total: int
-    records: list[FrameRecord] = field(default_factory=list)
-    skipped: list[dict[str, Any]] = field(default_factory=list)
-    curve: list[dict[str, Any]] = field(default_factory=list)  # per-frame metrics
-    memory: list[tuple[int, int, int, int, int]] = field(default_factory=list)  # frame, voxels, state / TSDF bytes, RSS
-    final: dict[str, Any] = field(default_factory=dict)
-    prediction: ScenePrediction | None = None
-    wall_seconds: float = 0.0
-
-    def timing(self) -> dict[str, Any]:
-        """Mean stage times (ms), FPS and input sizes over the processed frames."""
-        return timing_summary(self.records)
-
-    def drift(self) -> list[dict[str, Any]]:
-        """Error vs a full forward, per measured frame: ``{frame, kind, all, updated}``."""
-        out = []
-        for r in self.records:
-            for kind, err in r.drift.items():
-                out.append({"frame": r.index, "kind": kind, **err})
-        return out
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-ready summary (no per-voxel arrays)."""
-        return {
-            "scene": self.name,
-            "method": self.method,
-            "frames": self.frames_total,
-            "processed": len(self.records),
-            "skipped": len(self.skipped),
-            "skipped_frames": self.skipped,
-            "final": self.final,
-            "timing": self.timing(),
-            "curve": self.curve,
-            "drift": self.drift(),
-            "memory": [{"frame": f, "voxels": v, "bytes": b, "tsdf_bytes": t, "rss": r}
-                       for f, v, b, t, r in self.memory],
-            "wall_seconds": self.wall_seconds,
-            "unpredicted_voxels": 0 if self.prediction is None else self.prediction.num_unpredicted,
-        }
-
-
-def timing_summary(records: Sequence[FrameRecord]) -> dict[str, Any]:
-    """Per-stage mean ms, ``total_ms``, ``network_ms`` (network + refresh), ``fps`` (joint
-    semantic + instance), ``network_fps``, mean ``points`` (network input voxels) per frame."""
-    recs = [r for r in records if r.timings]
-    if not recs:
-        return {"frames": 0}
-    ms = {s: 1000.0 * float(np.mean([r.timings.get(s, 0.0) for r in recs])) for s in STAGES}
-    total = 1000.0 * float(np.mean([r.total_time for r in recs]))
-    net = ms["network"] + ms["refresh"]
-    return {
-        "frames": len(recs),
-        "stages_ms": ms,
-        "total_ms": total,
-        "network_ms": net,
-        "segmentation_ms": total - ms["tsdf"],
-        "fps": 1000.0 / total if total > 0 else None,
-        "segmentation_fps": 1000.0 / (total - ms["tsdf"]) if total - ms["tsdf"] > 0 else None,
-        "network_fps": 1000.0 / net if net > 0 else None,
-        "points": float(np.mean([r.num_input for r in recs])),
-        "updated": float(np.mean([r.num_updated for r in recs])),
-        "changed": float(np.mean([r.num_changed for r in recs])),
-        "refreshes": int(sum(r.refreshed for r in recs)),
-    }
-
-
-def rss_bytes() -> int:
-    """Resident set size of this process (0 where /proc is unavailable)."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return 0
-
-
-def save_frame_prediction(path: Path, pred: ScenePrediction, frame: int) -> None:
-    """Per-frame prediction file: grid, semantic, instance (npz)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, frame=frame, grid=pred.grid, semantic=pred.semantic, instance=pred.instance)
 
 
 def run_sequence(pipeline: OnlinePipeline, seq: SequenceInput, settings: RunSettings | None = None,
@@ -413,34 +227,6 @@ def _record(res: SequenceResult, rec: FrameRecord, pipe: OnlinePipeline, st: Run
         save_frame_prediction(Path(st.out_dir) / "frames" / tag / res.name / f"{i:06d}.npz", pred, i)
 
 
-def prediction_on_vertices(pred: ScenePrediction, vertices: np.ndarray, voxel_size: float
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Transfer voxel predictions to mesh vertices ``[V, 3]`` (nearest voxel centre), as the
-    submission export writes them.
-
-    Returns ``(semantic int64 [V], masks bool [K, V], labels int64 [K], scores float64 [K])`` for
-    the ``K`` predicted instances that keep at least one vertex.
-    """
-    if len(pred.grid) == 0:
-        raise ValueError("prediction has no voxels to transfer to the mesh")
-    tree = cKDTree(pred.grid.astype(np.float64) * voxel_size)
-    _, idx = tree.query(np.asarray(vertices, dtype=np.float64), k=1)
-    masks = pred.instance[idx][None, :] == pred.instance_ids[:, None]
-    keep = masks.any(axis=1)
-    return pred.semantic[idx], masks[keep], pred.instance_labels[keep], pred.instance_scores[keep]
-
-
-def export_submission(res: SequenceResult, vertices: np.ndarray, voxel_size: float, out_dir: Path) -> dict[str, str]:
-    """ScanNet benchmark files for one scene: ``semantic/<scene>.txt`` and
-    ``instance/<scene>.txt`` + masks. Returns the written paths."""
-    if res.prediction is None:
-        raise ValueError(f"{res.name}: no prediction to export")
-    sem, masks, labels, scores = prediction_on_vertices(res.prediction, vertices, voxel_size)
-    sem_path = write_semantic_submission(Path(out_dir) / "semantic", res.name, sem)
-    inst_path = write_instance_submission(Path(out_dir) / "instance", res.name, masks, labels, scores)
-    return {"semantic": str(sem_path), "instance": str(inst_path)}
-
-
 # ------------------------------------------------------------------------- several methods
 def parse_method(label: str) -> tuple[str, bool]:
     """``"ins_np+unc"`` -> ``("ins_np", True)``; ``"frustum"`` -> ``("frustum", False)``."""
@@ -477,9 +263,9 @@ class MethodRun:
             pts = by_k[k]
             row: dict[str, Any] = {"frame": k - 1, "processed": k, "sequences": len(pts)}
             for m in CURVE_SCALARS:
-                row[m] = _mean_defined(p.get(m) for p in pts)
+                row[m] = mean_defined(p.get(m) for p in pts)
             names = dict.fromkeys(n for p in pts for n in p.get("iou", {}))
-            row["iou"] = {n: _mean_defined(p.get("iou", {}).get(n) for p in pts) for n in names}
+            row["iou"] = {n: mean_defined(p.get("iou", {}).get(n) for p in pts) for n in names}
             out.append(row)
         return out
 

@@ -27,16 +27,10 @@ from insconv.data.train.groups import feature_channels
 from insconv.lit import load_model  # the Lightning-free checkpoint reader
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
 from insconv.online.ablation import AblationSpec, ModelSet, run_ablation
+from insconv.online.evaluation import export_submission
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
 from insconv.online.report import write_prediction_plys, write_run_report
-from insconv.online.runner import (
-    RunSettings,
-    SceneSource,
-    dataset_sequences,
-    export_submission,
-    parse_method,
-    run_methods,
-)
+from insconv.online.runner import RunSettings, SceneSource, dataset_sequences, parse_method, run_methods
 from insconv.online.sources import (
     IncrementalNetwork,
     PlainNetwork,

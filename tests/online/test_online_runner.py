@@ -494,8 +494,8 @@ def test_claim_verdicts_follow_the_paired_spread():
 
 def test_scene_metrics_score_masks_with_and_without_their_labels():
     from insconv.data.labels import SCANNET20_CLASSES
+    from insconv.online.evaluation import evaluate_prediction
     from insconv.online.pipeline import ScenePrediction
-    from insconv.online.runner import evaluate_prediction
 
     chair, table = SCANNET20_CLASSES.index("chair"), SCANNET20_CLASSES.index("table")
     # 40 voxels: a chair (0-19), a table (20-39); predicted: the chair's mask labelled table,

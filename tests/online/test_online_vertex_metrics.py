@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from insconv.online.evaluation import SceneEvaluator, prediction_on_vertices
 from insconv.online.pipeline import ScenePrediction
-from insconv.online.runner import SceneEvaluator, prediction_on_vertices
 
 FLOOR, CABINET = 1, 2
 
