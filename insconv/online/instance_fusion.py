@@ -364,14 +364,12 @@ class InstanceFusion:
         old_owner = _at(self._owner, pos, 0)
         old_label = torch.where(old_owner > 0, _at(self._label, pos, IGNORE_INDEX), IGNORE_INDEX)
         n_j = torch.bincount(ids, minlength=kk + 1)[1:]
-        size_before = self._size.clone()
         contact = None
         if self.contact_radius is not None and kk and len(self._rows):
             contact = self._contact(keys, ids, kk, self._size.numel())  # [cap, K], owners before the frame
 
         tgt, is_new = self._match(ids, u, n_j, found & (ids > 0) & (old_owner > 0), old_owner, contact)
-        grown = self._size.numel() - size_before.numel()
-        size_before = torch.cat([size_before, torch.zeros(grown, dtype=torch.int64)])
+        size_before = self._size.clone()  # _match only grows the tables (new slots hold 0)
         new_owner = tgt[ids]
         if not self.release_unassigned:
             new_owner = torch.where(ids == 0, old_owner, new_owner)
