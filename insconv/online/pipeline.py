@@ -5,7 +5,7 @@ One :meth:`OnlinePipeline.process` call per RGB-D frame:
 1. ``tsdf``: integrate the frame into the TSDF (:class:`insconv.data.recon.tsdf.TSDFReconstructor`)
    and apply its change set (new voxels + voxels whose features changed beyond the
    reconstruction's thresholds) to the :class:`~insconv.online.voxels.VoxelScene`.
-2. ``selection``: choose the network input (see *methods* below).
+2. ``selection``: choose the network input (the method's :class:`~insconv.online.methods.InputSelection`).
 3. ``network``: run it; outputs cover the *updated* voxels.
 4. ``clustering``: cluster the updated voxels into current instances (embeddings + spatial
    connectivity, thing classes only).
@@ -18,17 +18,7 @@ the frame's incremental step runs as usual, then a full forward of the current s
 every cache. Its outputs only measure the drift (``use_refresh_outputs=False``, the paper's
 protocol) or replace the frame's outputs (``True``).
 
-Methods:
-
-- ``full``: full forward + full clustering of the whole current scene each frame (no temporal
-  fusion: semantics and instances are those of the frame).
-- ``frustum``: standard sparse conv on the voxels inside the current view frustum only
-  (the paper's "without INS-Conv" row); fusion as for the incremental methods.
-- ``blocks``: map-based block re-inference: every ``block_size``^3 block the frame touched is
-  re-inferred on its own (blocks are independent batch items) and its voxels' labels are
-  overwritten (``latest`` semantics, no majority forcing); instances as for the others.
-- ``ins``, ``ins_np``, ``exact``: incremental inference in that mode, input = the change set,
-  optionally filtered by uncertainty (:mod:`insconv.online.selection`).
+Methods (``PipelineConfig.method``): :mod:`insconv.online.methods`, one input-selection object each.
 """
 
 from __future__ import annotations
@@ -54,19 +44,12 @@ from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
 from insconv.online.clustering import InstanceClusterer
 from insconv.online.instance_fusion import InstanceFusion
-from insconv.online.selection import (
-    DEFAULT_THETA,
-    changed_only,
-    frustum_mask,
-    select_inputs,
-    voxel_centres,
-)
+from insconv.online.methods import INCREMENTAL_METHODS, FrameView, InputSelection, build_selection
+from insconv.online.selection import DEFAULT_THETA
 from insconv.online.semantic_fusion import SemanticFusion
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
 from insconv.online.voxels import GrowArray, VoxelScene
-from insconv.sparse.coords import pack_grid
 
-METHODS = ("full", "frustum", "blocks", "ins", "ins_np", "exact")
 STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
 JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
 """Stages of a frame's joint (semantic + instance) time: all but the TSDF."""
@@ -74,14 +57,14 @@ JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
 
 def method_label(method: str, uncertainty: bool) -> str:
     """Display name, e.g. ``ins_np+unc``."""
-    return f"{method}+unc" if uncertainty and method in ("ins", "ins_np", "exact") else method
+    return f"{method}+unc" if uncertainty and method in INCREMENTAL_METHODS else method
 
 
 @dataclass
 class PipelineConfig:
     """Pipeline settings (plain primitives; see ``conf/online/``).
 
-    method: one of :data:`METHODS`. uncertainty: uncertainty-guided selection (incremental
+    method: one of :data:`insconv.online.methods.METHODS`. uncertainty: uncertainty-guided selection (incremental
     methods only). theta: uncertainty threshold. surround_pixel_margin / surround_depth_margin:
     enlargement of the frustum in which uncertain voxels are added (image fraction / metres).
     context_radius: ``ins`` / ``ins_np`` only: voxels within this many voxels (Chebyshev) of
@@ -116,8 +99,7 @@ class PipelineConfig:
     keep_features: bool = False
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        self.selection()  # refuses an unknown method or block size
         if not 0.0 <= self.theta <= 1.0:
             raise ValueError(f"theta must lie in [0, 1], got {self.theta}")
         if self.refresh_every < 0 or self.drift_every < 0 or self.context_radius < 0:
@@ -125,12 +107,17 @@ class PipelineConfig:
         if self.coarse_every < 1 or (self.coarse_from is not None and self.coarse_from < 1):
             raise ValueError(f"coarse_every must be >= 1 and coarse_from >= 1 or null, got "
                              f"{self.coarse_every}, {self.coarse_from}")
-        if self.block_size < 1:
-            raise ValueError(f"block_size must be >= 1, got {self.block_size}")
 
     @property
     def incremental(self) -> bool:
-        return self.method in ("ins", "ins_np", "exact")
+        return self.method in INCREMENTAL_METHODS
+
+    def selection(self) -> InputSelection:
+        """A new input selection of :attr:`method` with these settings."""
+        return build_selection(self.method, uncertainty=self.uncertainty, theta=self.theta,
+                               surround_pixel_margin=self.surround_pixel_margin,
+                               surround_depth_margin=self.surround_depth_margin,
+                               context_radius=self.context_radius, block_size=self.block_size)  # fmt: skip
 
     @property
     def label(self) -> str:
@@ -201,20 +188,6 @@ class _Timer:
             self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - t0
 
 
-def _touched_blocks(frame_blocks: np.ndarray, resolution: int, block_size: int) -> np.ndarray:
-    """``block_size`` blocks (int64 ``[B, 3]``, unique) overlapped by TSDF blocks ``[T, 3]``."""
-    lo = np.floor_divide(frame_blocks.astype(np.int64) * resolution, block_size)
-    hi = np.floor_divide((frame_blocks.astype(np.int64) + 1) * resolution - 1, block_size)
-    out = [lo]
-    span = int((hi - lo).max(initial=0))
-    for dx in range(span + 1):
-        for dy in range(span + 1):
-            for dz in range(span + 1):
-                if dx or dy or dz:
-                    out.append(np.minimum(lo + np.array([dx, dy, dz]), hi))
-    return np.unique(np.concatenate(out), axis=0)
-
-
 class OnlinePipeline:
     """Online semantic + instance segmentation of a growing reconstruction.
 
@@ -248,7 +221,8 @@ class OnlinePipeline:
             want = "an IncrementalNetwork" if config.incremental else "a PlainNetwork"
             raise ValueError(f"method {config.method!r} needs {want}, got {type(network).__name__}")
         self.network = network
-        if config.method in ("ins", "ins_np") and config.coarse_from is not None and config.coarse_every > 1:
+        self.selection = config.selection()
+        if self.selection.coarse_lag and config.coarse_from is not None and config.coarse_every > 1:
             network.set_coarse_lag(config.coarse_from, config.coarse_every)
         if reference is None:
             reference = network.reference if config.incremental else network
@@ -259,7 +233,7 @@ class OnlinePipeline:
         self.clusterer = InstanceClusterer() if clusterer is None else clusterer
         self.instance_fusion = InstanceFusion() if instance_fusion is None else instance_fusion
         self.semantic_fusion = SemanticFusion() if semantic_fusion is None else semantic_fusion
-        if config.method in ("full", "blocks"):  # labels are replaced, never accumulated
+        if not self.selection.accumulates:
             self.semantic_fusion.mode = "latest"
         self.feature_names = tuple(feature_names)
         want = network.in_channels
@@ -268,7 +242,7 @@ class OnlinePipeline:
                 f"input features {list(self.feature_names)} give {change_set_channels(self.feature_names)} "
                 f"channels but the network expects {want}"
             )
-        self.measure_drift = self.reference is not None and config.method != "full" and (
+        self.measure_drift = self.reference is not None and self.selection.approximate and (
             config.drift_every > 0 or (config.incremental and config.refresh_every > 0 and config.drift_around_refresh)
         )
         self.keep_features = config.keep_features or self.measure_drift
@@ -285,7 +259,7 @@ class OnlinePipeline:
         self._unc = GrowArray(np.float32, fill=np.nan)
         self._feat: GrowArray | None = None
         self._logit: GrowArray | None = None
-        self._block_keys = GrowArray(np.int64)
+        self.selection.reset()
         self.frames = 0  # processed frames with a non-empty reconstruction
         self._started = False
         self._after_refresh = False
@@ -311,7 +285,8 @@ class OnlinePipeline:
     def nbytes(self) -> int:
         """Bytes of per-voxel state: scene, stored outputs, the incremental network's caches and
         the semantic / instance fusion states (the TSDF: :meth:`tsdf_nbytes`)."""
-        extra = sum(g.buf.nbytes for g in (self._unc, self._feat, self._logit, self._block_keys) if g is not None)
+        extra = sum(g.buf.nbytes for g in (self._unc, self._feat, self._logit) if g is not None)
+        extra += self.selection.nbytes()
         net = self.network.nbytes() if self.config.incremental else 0
         fusion = self.semantic_fusion.nbytes() + self.instance_fusion.nbytes()
         return self.scene.nbytes() + extra + net + fusion
@@ -353,8 +328,7 @@ class OnlinePipeline:
         timer = timer or _Timer(self.device)
         with timer("tsdf"):
             rows, is_new = self.scene.apply(cs.grid, cs.colors, cs.tsdf, cs.semantic, cs.instance)
-            if cfg.method == "blocks" and len(cs.grid):
-                self._block_keys.extend(self._block_key(cs.grid[is_new.numpy()]))
+            self.selection.on_apply(cs.grid, is_new.numpy())
         n = len(self.scene)
         rec.num_voxels, rec.num_changed, rec.num_new = n, int(rows.numel()), int(is_new.sum())
         if n == 0:
@@ -379,13 +353,16 @@ class OnlinePipeline:
             self._started = True
         else:
             with timer("selection"):
-                in_rows, coords, feats, sel = self._select(rows, cs.blocks, intrinsic, pose, w, h)
-            rec.num_input = int(in_rows.numel())
-            if sel is not None:
-                rec.num_added, rec.num_dropped = sel.num_added, sel.num_dropped
-                rec.num_context = rec.num_input - sel.num_selected
+                rc = self.recon_config
+                x = self.selection.select(self.scene, FrameView(
+                    rows, cs.blocks, self.uncertainty, intrinsic, pose, w, h, rc.depth_min, rc.depth_max,
+                    rc.block_resolution))  # fmt: skip
+            rec.num_input = int(x.rows.numel())
+            if x.selection is not None:
+                rec.num_added, rec.num_dropped = x.selection.num_added, x.selection.num_dropped
+                rec.num_context = rec.num_input - x.selection.num_selected
             with timer("network"):
-                out_rows, out = self._infer(in_rows, coords, feats, complete=refresh)
+                out_rows, out = self._infer(x.rows, x.coords, x.feats, complete=refresh)
             if refresh:
                 if self.measure_drift:  # the network's own estimate just before the refresh
                     pre_refresh = self.network.estimate()
@@ -437,64 +414,18 @@ class OnlinePipeline:
         with timer("clustering"):
             clusters = self.clusterer(self.scene.coords(out_rows), probs, out.embedding)
         with timer("fusion"):
-            if cfg.method == "full":
+            if self.selection.instances_per_frame:
                 self.instance_fusion.reset()
             self.instance_fusion.update(keys, clusters.instance_ids, clusters.means, pred)
         with timer("semantic"):
             obs = probs
-            if cfg.force_majority and cfg.method != "blocks":
+            if cfg.force_majority and self.selection.instance_majority:
                 forced = self.instance_fusion.force_majority_labels(keys, pred)
                 differ = forced != pred
                 if bool(differ.any()):
                     obs = probs.clone()
                     obs[differ] = torch.nn.functional.one_hot(forced[differ], probs.shape[1]).to(probs.dtype)
             self.semantic_fusion.update(keys, obs)
-
-    # ---------------------------------------------------------------- methods
-    def _block_key(self, grid: np.ndarray) -> np.ndarray:
-        return pack_grid(np.floor_divide(grid.astype(np.int64), self.config.block_size))
-
-    def _select(self, changed: Tensor, frame_blocks: np.ndarray, intrinsic, pose, w: int, h: int):
-        """Network input ``(rows [M], coords [M, 4], feats [M, C], Selection | None)``."""
-        cfg, scene, rc = self.config, self.scene, self.recon_config
-        n = len(scene)
-        sel = None
-        if cfg.method == "full":
-            rows = torch.arange(n)
-        elif cfg.method == "frustum":
-            inside = frustum_mask(scene.centres, intrinsic, pose, w, h, rc.depth_min, rc.depth_max)
-            inside[changed] = True
-            rows = torch.nonzero(inside).squeeze(1)
-        elif cfg.method == "blocks":
-            touched = _touched_blocks(frame_blocks, rc.block_resolution, cfg.block_size)
-            tkeys = pack_grid(touched)
-            rows = torch.from_numpy(np.flatnonzero(np.isin(self._block_keys.view, tkeys)))
-            if changed.numel():
-                rows = torch.unique(torch.cat([rows, changed]))
-            grid = scene.grid[rows.numpy()].astype(np.int64)
-            blk = np.floor_divide(grid, cfg.block_size)
-            _, batch = np.unique(self._block_key(grid), return_inverse=True)
-            local = grid - blk * cfg.block_size
-            coords = torch.from_numpy(np.concatenate([batch.reshape(-1, 1), local], 1).astype(np.int32))
-            return rows, coords, scene.features(rows), None
-        elif cfg.uncertainty:
-            unc = torch.from_numpy(self.uncertainty)
-            cand = torch.nonzero(unc > cfg.theta).squeeze(1)
-            surround = torch.zeros(n, dtype=torch.bool)
-            if cand.numel():
-                pts = voxel_centres(torch.from_numpy(scene.grid[cand.numpy()]), scene.voxel_size)
-                surround[cand] = frustum_mask(
-                    pts, intrinsic, pose, w, h, rc.depth_min, rc.depth_max,
-                    cfg.surround_pixel_margin, cfg.surround_depth_margin,
-                )
-            sel = select_inputs(changed, unc, surround, cfg.theta)
-            rows = sel.rows
-        else:
-            sel = changed_only(changed, n)
-            rows = sel.rows
-        if cfg.context_radius and cfg.method in ("ins", "ins_np"):
-            rows = scene.neighbourhood(rows, cfg.context_radius)
-        return rows, scene.coords(rows), scene.features(rows), sel
 
     def _rows_of(self, out: SegmentationOutput) -> tuple[Tensor, SegmentationOutput]:
         rows = self.scene.rows_of_coords(out.coords)
@@ -562,7 +493,7 @@ class OnlinePipeline:
         """Current semantic + instance predictions of every voxel of the scene."""
         keys = self.scene.keys()
         sem = self.semantic_fusion.labels(keys)
-        if self.config.force_majority and self.config.method != "blocks":
+        if self.config.force_majority and self.selection.instance_majority:
             sem = self.instance_fusion.force_majority_labels(keys, sem)
         unknown = sem == IGNORE_INDEX
         sem = torch.where(unknown, torch.full_like(sem, fill_label), sem)

@@ -32,11 +32,8 @@ from insconv.data.recon.tsdf import check_frame_input
 from insconv.data.scene import FrameSequence, SkippedFrameWarning, frame_label
 from insconv.metrics.instance_ap import BENCHMARK_MIN_REGION_VERTICES
 from insconv.online.evaluation import CURVE_SCALARS, SceneEvaluator, evaluate_prediction, mean_defined
-from insconv.online.pipeline import (
-    METHODS,
-    FrameRecord,
-    OnlinePipeline,
-)
+from insconv.online.methods import INCREMENTAL_METHODS, METHODS
+from insconv.online.pipeline import FrameRecord, OnlinePipeline
 from insconv.online.records import SequenceResult, rss_bytes, save_frame_prediction, timing_summary
 
 
@@ -231,7 +228,7 @@ def _record(res: SequenceResult, rec: FrameRecord, pipe: OnlinePipeline, st: Run
 def parse_method(label: str) -> tuple[str, bool]:
     """``"ins_np+unc"`` -> ``("ins_np", True)``; ``"frustum"`` -> ``("frustum", False)``."""
     base, _, suffix = label.partition("+")
-    if base not in METHODS or suffix not in ("", "unc") or (suffix and base not in ("ins", "ins_np", "exact")):
+    if base not in METHODS or suffix not in ("", "unc") or (suffix and base not in INCREMENTAL_METHODS):
         raise ValueError(
             f"unknown online method {label!r}: use one of {METHODS}, the incremental ones optionally "
             "with '+unc' (uncertainty-guided selection)"
