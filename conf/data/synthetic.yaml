@@ -33,8 +33,9 @@ max_voxels: 5000          # crop training groups to about this many complete vox
 partial_source: auto      # auto | cache | sweep
 val_levels: null          # default: K evenly spaced levels
 val_max_voxels: null
-batch_size: 2             # groups per batch: >= 2 rooms in every BatchNorm (one room per step
-                          # teaches per-room normalisation that no running statistic reproduces)
+batch_size: 2             # groups per step over all processes: >= 2 rooms in every BatchNorm (one
+                          # room per step teaches per-room normalisation that no running statistic
+                          # reproduces; several processes share their statistics, trainer=ddp_cpu)
 val_batch_size: 1
 num_workers: 1
 pin_memory: false

@@ -11,7 +11,7 @@ trainer:
   check_val_every_n_epoch: 8
   devices: 4
 data:
-  batch_size: 2
+  batch_size: 8            # groups per step over the 4 GPUs (2 each)
   max_voxels: 250000
   augment:
     elastic: [[0.12, 0.08], [0.48, 0.32]]

@@ -1,4 +1,6 @@
-# DDP simulated on CPU: 2 processes (ddp_spawn, gloo). For tests and debugging.
+# Data parallel over CPU processes on one machine (ddp_spawn, gloo): each process trains on
+# data.batch_size / devices groups per step with 1 torch thread (callbacks TorchThreads),
+# gradients all-reduced, BatchNorm statistics over all processes (SparseBatchNormSync).
 defaults:
   - default
 
@@ -6,4 +8,5 @@ strategy: ddp_spawn
 accelerator: cpu
 devices: 2
 num_nodes: 1
-sync_batchnorm: false
+plugins:
+  - _target_: insconv.lit.layer_sync.SparseBatchNormSync

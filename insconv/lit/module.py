@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from hydra.utils import instantiate
 from lightning.pytorch import LightningModule
 from torch import Tensor
@@ -26,7 +27,7 @@ from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES, SCANNET20_CLASSES, TH
 from insconv.data.train.collate import GroupBatch
 from insconv.losses import InsConvLoss, LossTargets, uncertainty_targets
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
-from insconv.models import InsConvNet, SegmentationOutput, recalibrate_batchnorm
+from insconv.models import InsConvNet, SegmentationOutput, average_running_statistics, recalibrate_batchnorm
 from insconv.online.clustering import InstanceClusterer
 
 log = logging.getLogger(__name__)
@@ -169,6 +170,7 @@ class InsConvLitModule(LightningModule):
     def on_validation_epoch_start(self) -> None:
         if self.trainer.state.fn == "fit" and not self.trainer.sanity_checking:
             recalibrate_batchnorm(self.net, [b.sparse() for b in self._recent])
+            average_running_statistics(self.net)  # every process validates with the same statistics
 
     # ------------------------------------------------------------------ validation
     def validation_step(self, batch: GroupBatch, batch_idx: int) -> None:
@@ -201,8 +203,19 @@ class InsConvLitModule(LightningModule):
                                       out.embedding[rows].float().cpu())  # fmt: skip
             self.val_instances.add_clusters(batch.semantic[rows].cpu(), batch.instance[rows].cpu(), clusters)
 
+    def _gather_instances(self) -> None:
+        """With several processes, every one gets the scenes of all (AP is not a mean over them)."""
+        if self.val_instances is None or not (dist.is_available() and dist.is_initialized()):
+            return
+        parts: list = [None] * dist.get_world_size()
+        dist.all_gather_object(parts, self.val_instances.summaries())
+        self.val_instances.reset()
+        for p in parts:
+            self.val_instances.add_summaries(p)
+
     def on_validation_epoch_end(self) -> None:
         log: dict[str, Tensor | float] = {}
+        self._gather_instances()
         if self.val_instances is not None and len(self.val_instances):
             ap = self.val_instances.compute()
             log.update({f"val/{k}": _finite(torch.tensor(ap[k])) for k in ("ap", "ap50", "ap25")})

@@ -137,6 +137,16 @@ class InstanceAPEvaluator:
     def __len__(self) -> int:
         return len(self._scenes)
 
+    def summaries(self) -> list:
+        """The added scenes' match summaries (picklable), e.g. to gather them from several processes."""
+        return list(self._scenes)
+
+    def add_summaries(self, summaries: Sequence) -> None:
+        """Add scenes summarised by another evaluator's :meth:`summaries`."""
+        if not all(isinstance(s, _Scene) for s in summaries):
+            raise TypeError("add_summaries: expected the items of InstanceAPEvaluator.summaries()")
+        self._scenes.extend(summaries)
+
     def add_scene(
         self,
         gt_semantic: Any,

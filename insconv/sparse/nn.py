@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.distributed as dist
 from torch import Tensor, nn
 
 from insconv.sparse.conv import sparse_conv
@@ -86,10 +87,64 @@ class SparseLinear(nn.Module):
 
 
 class SparseBatchNorm(nn.BatchNorm1d):
-    """BatchNorm over all sites of the batch (statistics per channel)."""
+    """BatchNorm over all sites of the batch (statistics per channel).
+
+    ``sync_group``: a ``torch.distributed`` process group (set by the trainer for data-parallel
+    training, e.g. :class:`insconv.lit.layer_sync.SparseBatchNormSync`); in training mode the
+    statistics are then those of the sites of every process in it, as if their batches were
+    one. Not part of the state dict.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.sync_group = None
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        if self.training and self.sync_group is not None:
+            return x.replace(_synced_batch_norm(self, x.feats, self.sync_group))
         return x.replace(super().forward(x.feats))
+
+
+def _synced_batch_norm(bn: nn.BatchNorm1d, x: Tensor, group) -> Tensor:
+    """``bn`` in training mode over the rows ``x [N, C]`` of every process of ``group``.
+
+    Each process contributes (rows, mean, centred sum of squares) per channel in float64 into its
+    own slot of a ``[world, 2C + 1]`` table, summed over the group by an autograd-aware all-reduce
+    (its backward sums the gradients over the group, so each process's input gets the gradient
+    of every process's loss through the shared statistics); the slots are combined by Chan's
+    parallel formula. The running statistics advance as in :func:`torch.nn.functional.batch_norm`.
+    """
+    # only data-parallel training gets here; builds without torch.distributed lack the module
+    from torch.distributed.nn.functional import all_reduce
+
+    world, rank = dist.get_world_size(group), dist.get_rank(group)
+    c = x.shape[1]
+    xf = x.to(torch.promote_types(x.dtype, torch.float32))
+    n = float(x.shape[0])
+    mean_r = xf.double().mean(0) if n else xf.new_zeros(c, dtype=torch.float64)
+    m2_r = ((xf.double() - mean_r) ** 2).sum(0)
+    own = torch.cat([mean_r.new_tensor([n]), mean_r, m2_r])
+    table = torch.zeros(world, 2 * c + 1, dtype=torch.float64, device=x.device)
+    table = all_reduce(table.index_copy(0, torch.tensor([rank], device=x.device), own[None]), group=group)
+    counts, means, m2s = table[:, :1], table[:, 1 : c + 1], table[:, c + 1 :]
+    total = float(counts.sum())
+    if total == 0:
+        return xf
+    mean = (counts * means).sum(0) / total
+    m2 = (m2s + counts * (means - mean) ** 2).sum(0)
+    var = m2 / total
+    if bn.track_running_stats:
+        with torch.no_grad():
+            bn.num_batches_tracked.add_(1)
+            f = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+            unbiased = m2 / max(total - 1.0, 1.0)
+            bn.running_mean.mul_(1 - f).add_(mean.to(bn.running_mean.dtype), alpha=f)
+            bn.running_var.mul_(1 - f).add_(unbiased.to(bn.running_var.dtype), alpha=f)
+    scale = torch.rsqrt(var + bn.eps).to(xf.dtype)
+    y = (xf - mean.to(xf.dtype)) * scale
+    if bn.affine:
+        y = y * bn.weight.to(xf.dtype) + bn.bias.to(xf.dtype)
+    return y
 
 
 class SparseReLU(nn.ReLU):

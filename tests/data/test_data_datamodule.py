@@ -78,12 +78,17 @@ def test_ranks_split_the_training_scenes(cache):
 
     seen = []
     for rank in (0, 1):
-        dm = _dm(cache)
+        dm = _dm(cache, batch_size=2)  # groups per step over both ranks: one each
         dm.trainer = FakeTrainer(rank)
         dm.setup()
+        assert dm.per_process_batch_size() == 1
         seen.append([b.names[0] for b in dm.train_dataloader()])
     assert len(seen[0]) == len(seen[1]) == 2  # 3 scenes padded to 4 over 2 ranks
     assert set(seen[0]) | set(seen[1]) == {"s0", "s1", "s2"}
+    dm = _dm(cache, batch_size=3)
+    dm.trainer = FakeTrainer(0)
+    with pytest.raises(ValueError, match=r"data.batch_size=3 groups per step cannot be split over 2 processes"):
+        dm.train_dataloader()
 
 
 def test_bad_input(tmp_path, cache):

@@ -9,6 +9,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from trainkit import CONF_DIR, compose_train
 
+from insconv.lit.layer_sync import SparseBatchNormSync
 from insconv.tasks._hydra import instantiate_group
 
 CONF = Path(CONF_DIR)
@@ -64,10 +65,12 @@ def test_callbacks_and_loggers_instantiate(tmp_path):
 
 
 def test_trainer_kinds(tmp_path):
-    sim = compose_train(_base(tmp_path) + ["trainer=ddp_sim"]).trainer
-    assert sim.strategy == "ddp_spawn" and sim.devices == 2 and sim.accelerator == "cpu"
+    cpu = compose_train(_base(tmp_path) + ["trainer=ddp_cpu"]).trainer
+    assert cpu.strategy == "ddp_spawn" and cpu.devices == 2 and cpu.accelerator == "cpu"
     ddp = compose_train(_base(tmp_path) + ["trainer=ddp"]).trainer
-    assert ddp.strategy == "ddp" and ddp.sync_batchnorm is True
+    assert ddp.strategy == "ddp" and not ddp.get("sync_batchnorm")  # torch's SyncBatchNorm takes no SparseTensor
+    for t in (cpu, ddp):
+        assert [type(p) for p in instantiate(t.plugins)] == [SparseBatchNormSync]
 
 
 @pytest.mark.skipif(find_spec("hydra_plugins.hydra_optuna_sweeper") is None,

@@ -1,4 +1,4 @@
-"""train(cfg) on the real config, shrunk: fast_dev_run, ddp_sim, kill-and-resume, multirun, train -> eval."""
+"""train(cfg) on the real config, shrunk: fast_dev_run, ddp_cpu, kill-and-resume, multirun, train -> eval."""
 
 import json
 import math
@@ -97,12 +97,12 @@ def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_pat
     assert all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa)
 
 
-def test_ddp_sim_two_cpu_processes(tiny_cache_dir, tmp_path):
-    value, out = _run(tmp_path, tiny_cache_dir, "trainer=ddp_sim", "trainer.max_epochs=1", "validate_best=false",
-                      "trainer.check_val_every_n_epoch=1", "data.batch_size=1")  # fmt: skip
+def test_ddp_two_cpu_processes(tiny_cache_dir, tmp_path):
+    value, out = _run(tmp_path, tiny_cache_dir, "trainer=ddp_cpu", "trainer.max_epochs=1", "validate_best=false",
+                      "trainer.check_val_every_n_epoch=1", "data.batch_size=2")  # fmt: skip
     assert math.isfinite(value)
     summary = json.loads((out / "train.json").read_text())
-    assert summary["global_step"] == 2  # 4 train scenes over 2 ranks, batch 1
+    assert summary["global_step"] == 2  # 4 train scenes, 2 groups per step: one in each process
     ckpt = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)
     assert ckpt["global_step"] == 2
 

@@ -75,7 +75,9 @@ class InsConvDataModule(LightningDataModule):
             ``augment: null`` or ``enabled: false`` turns augmentation off).
         val_levels: completeness levels of the validation partial scenes (default evenly
             spaced); val_max_voxels: crop validation groups (default: full scenes).
-        batch_size / val_batch_size: groups per batch. num_workers, pin_memory,
+        batch_size: groups per optimizer step over all processes (each of W data-parallel
+            processes loads ``batch_size / W``, so a recipe means the same on any number of
+            them); val_batch_size: groups per validation batch in each process. num_workers, pin_memory,
             persistent_workers: DataLoader settings. seed: data randomness.
         max_scenes: use at most this many scenes per split (quick runs).
         synthetic: ``SyntheticConfig`` fields of the synthetic set to build (None: the
@@ -245,10 +247,18 @@ class InsConvDataModule(LightningDataModule):
             persistent_workers=self.persistent_workers,
         )  # fmt: skip
 
+    def per_process_batch_size(self) -> int:
+        """Training groups per batch in each process: ``batch_size`` split over the processes."""
+        world = self._world()[0]
+        if self.batch_size % world:
+            raise ValueError(f"data.batch_size={self.batch_size} groups per step cannot be split over {world} "
+                             f"processes; use a multiple of {world}")  # fmt: skip
+        return self.batch_size // world
+
     def train_dataloader(self) -> DataLoader:
         if self.train_set is None:
             self.setup("fit")
-        return self._loader(self.train_set, self.batch_size, shuffle=True, pad=True)
+        return self._loader(self.train_set, self.per_process_batch_size(), shuffle=True, pad=True)
 
     def val_dataloader(self) -> DataLoader:
         if self.val_set is None:
