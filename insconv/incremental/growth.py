@@ -1,9 +1,10 @@
-"""Append-only state: growth buffers, a growing coordinate index, sorted row-set helpers.
+"""Append-only state: the growth buffer, the key index, a growing coordinate index.
 
-Incremental inference never re-sorts or rebuilds scene-sized structures per frame: rows are
-appended (row ids stay stable until the next refresh), buffers grow geometrically (amortised
-O(1) per appended row) and the coordinate index is a voxel-block table whose block directory
-grows by the logarithmic method (amortised O(log #blocks) per new block).
+Incremental inference and the online states never re-sort or rebuild scene-sized structures
+per frame: rows are appended (row ids stay stable until the next refresh), buffers grow
+geometrically (amortised O(1) per appended row, :class:`GrowBuffer`), int64 keys map to rows
+through one append-only index (:class:`KeyRows`), and the coordinate index (:class:`SiteSet`)
+is a dense grid or voxel blocks whose block directory is such an index.
 """
 
 from __future__ import annotations
@@ -78,42 +79,106 @@ class GrowBuffer:
         return torch.arange(start, start + k, dtype=torch.int64, device=self.device)
 
 
-class _SortedRuns:
-    """int64 key -> int64 value map as a few sorted runs (the logarithmic method).
+def _sorted_lookup(table: Tensor, query: Tensor) -> tuple[Tensor, Tensor]:
+    """Positions of ``query [N]`` in the sorted ``table [M]``.
 
-    Inserting ``k`` keys adds a sorted run; runs are merged while the newest is at least half
-    the size of the one before, so there are at most ``log2(size)`` runs and each key is
-    merged O(log size) times overall.
+    Returns ``(pos [N] int64, found [N] bool)``; ``pos`` is clamped into ``[0, M)`` (0 when
+    the table is empty) and only meaningful where ``found``.
+    """
+    if table.numel() == 0:
+        z = torch.zeros(query.shape, dtype=torch.int64, device=query.device)
+        return z, torch.zeros(query.shape, dtype=torch.bool, device=query.device)
+    pos = torch.searchsorted(table, query).clamp_(max=table.numel() - 1)
+    return pos, table[pos] == query
+
+
+def _sorted_insert(table: Tensor, new_keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Merge keys absent from ``table`` into it.
+
+    ``new_keys [K]`` must be unique and not in ``table``. Returns ``(merged [M+K],
+    old_pos [M], new_pos [K])``: ``merged[old_pos] == table`` and ``merged[new_pos] ==
+    new_keys``.
+    """
+    m, k = table.numel(), new_keys.numel()
+    if k == 0:
+        return table, torch.arange(m, device=table.device), new_keys.new_empty(0)
+    sorted_new, order = torch.sort(new_keys)
+    ins = torch.searchsorted(table, sorted_new)
+    slot_sorted = ins + torch.arange(k, device=table.device)
+    is_new = torch.zeros(m + k, dtype=torch.bool, device=table.device)
+    is_new[slot_sorted] = True
+    merged = torch.empty(m + k, dtype=torch.int64, device=table.device)
+    merged[slot_sorted] = sorted_new
+    old_pos = torch.nonzero(~is_new).squeeze(1)
+    merged[old_pos] = table
+    new_pos = torch.empty(k, dtype=torch.int64, device=table.device)
+    new_pos[order] = slot_sorted
+    return merged, old_pos, new_pos
+
+
+class KeyRows:
+    """The append-only key index: int64 keys -> dense rows ``0..n-1`` in insertion order (voxel
+    keys of the online states, block keys of :class:`SiteSet`).
+
+    Two sorted tables: the main one and one of recently added keys, merged into the main one
+    when it holds more than ``1 / MERGE_FRACTION`` of it (at least :attr:`MIN_RECENT` keys).
+    A frame adding ``K`` keys costs O(K log M) plus the amortised merges (O(MERGE_FRACTION)
+    per key), not O(M): values indexed by row never move.
     """
 
-    def __init__(self, device: torch.device) -> None:
-        self.device = device
-        self.runs: list[tuple[Tensor, Tensor]] = []
+    MERGE_FRACTION = 8
+    MIN_RECENT = 4096
+
+    def __init__(self, device: torch.device | str = "cpu") -> None:
+        self.device = torch.device(device)
+        empty = torch.zeros(0, dtype=torch.int64, device=self.device)
+        self._main = (empty, empty)  # (sorted keys, their rows)
+        self._recent = (empty, empty)
+        self.n = 0
 
     def __len__(self) -> int:
-        return sum(k.numel() for k, _ in self.runs)
-
-    def lookup(self, keys: Tensor) -> Tensor:
-        out = torch.full(keys.shape, -1, dtype=torch.int64, device=keys.device)
-        for rk, rv in self.runs:
-            pos = torch.searchsorted(rk, keys).clamp_(max=rk.numel() - 1)
-            out = torch.where(rk[pos] == keys, rv[pos], out)
-        return out
-
-    def insert(self, keys: Tensor, values: Tensor) -> None:
-        """Insert absent, unique ``keys [k]`` with ``values [k]``."""
-        if keys.numel() == 0:
-            return
-        k, order = torch.sort(keys)
-        self.runs.append((k, values[order]))
-        while len(self.runs) > 1 and 2 * self.runs[-1][0].numel() >= self.runs[-2][0].numel():
-            (k1, v1), (k2, v2) = self.runs[-2], self.runs.pop()
-            k, order = torch.sort(torch.cat([k1, k2]))
-            self.runs[-1] = (k, torch.cat([v1, v2])[order])
+        return self.n
 
     @property
     def nbytes(self) -> int:
-        return sum(k.numel() * 8 + v.numel() * 8 for k, v in self.runs)
+        """Bytes of the key and row tables."""
+        return sum(t.numel() * t.element_size() for t in (*self._main, *self._recent))
+
+    def find(self, keys: Tensor) -> Tensor:
+        """Row of each key ``[N]`` (int64), -1 where absent."""
+        rows = torch.full(keys.shape, -1, dtype=torch.int64, device=keys.device)
+        for table, table_rows in (self._main, self._recent):
+            pos, found = _sorted_lookup(table, keys)
+            if table.numel():
+                rows = torch.where(found, table_rows[pos], rows)
+        return rows
+
+    def add(self, keys: Tensor) -> Tensor:
+        """Append unique keys ``[K]`` that are absent; returns their rows ``n..n+K-1``."""
+        rows = torch.arange(self.n, self.n + keys.numel(), dtype=torch.int64, device=self.device)
+        if keys.numel() == 0:
+            return rows
+        self.n += keys.numel()
+        self._recent = _merge(self._recent, (keys, rows))
+        if self._recent[0].numel() > max(self.MIN_RECENT, self._main[0].numel() // self.MERGE_FRACTION):
+            self._main = _merge(self._main, self._recent)
+            self._recent = (self._recent[0][:0], self._recent[1][:0])
+        return rows
+
+    def sorted(self) -> tuple[Tensor, Tensor]:
+        """Every key, sorted ``[n]``, and its row ``[n]``."""
+        return _merge(self._main, self._recent)
+
+
+def _merge(a: tuple[Tensor, Tensor], b: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    """Union of two sorted ``(keys, rows)`` tables with disjoint keys (``b``'s keys in any order)."""
+    if b[0].numel() == 0:
+        return a
+    merged, old_pos, new_pos = _sorted_insert(a[0], b[0])
+    rows = torch.empty(merged.numel(), dtype=torch.int64, device=merged.device)
+    rows[old_pos] = a[1]
+    rows[new_pos] = b[1]
+    return merged, rows
 
 
 class SiteSet:
@@ -123,8 +188,8 @@ class SiteSet:
     (-1 when absent). While the padded bounding box has at most ``max_dense_cells`` cells the
     index is a dense int32 grid whose box grows by ``margin`` of its extent on each side that
     overflows (amortised: O(log extent) regrowths), so neighbour queries are one add and one
-    gather. Beyond that it switches to 8^3 voxel blocks: a block directory (sorted runs,
-    amortised O(log #blocks) per new block) plus a dense table per block (2 KiB per block).
+    gather. Beyond that it switches to 8^3 voxel blocks: a block directory (a
+    :class:`KeyRows` of block keys) plus a dense table per block (2 KiB per block).
     """
 
     def __init__(self, device: torch.device | str = "cpu", max_dense_cells: int = DENSE_GRID_MAX_CELLS,
@@ -137,7 +202,7 @@ class SiteSet:
         self.regrids = 0
         self._grid: Tensor | None = None
         self._lo = self._hi = self._strides = None
-        self._blocks: _SortedRuns | None = None
+        self._blocks: KeyRows | None = None
         self._table: GrowBuffer | None = None
 
     @property
@@ -206,7 +271,7 @@ class SiteSet:
 
     def _to_blocks(self) -> None:
         self._grid = None
-        self._blocks = _SortedRuns(self.device)
+        self._blocks = KeyRows(self.device)
         self._table = GrowBuffer((BLOCK_CELLS,), torch.int32, self.device, fill=-1, min_capacity=16)
         if self.n:
             self._block_insert(self.coords.data.to(torch.int64),
@@ -214,14 +279,12 @@ class SiteSet:
 
     def _block_insert(self, c: Tensor, rows: Tensor) -> None:
         bkey, local = self._split(c)
-        bid = self._blocks.lookup(bkey)
+        bid = self._blocks.find(bkey)
         miss = bid < 0
         if bool(miss.any()):
             new_keys, inverse = torch.unique(bkey[miss], return_inverse=True)
-            start = self._table.n
-            self._table.resize(start + new_keys.numel())
-            ids = torch.arange(start, start + new_keys.numel(), dtype=torch.int64, device=self.device)
-            self._blocks.insert(new_keys, ids)
+            ids = self._blocks.add(new_keys)  # block ids = rows of the block table
+            self._table.resize(self._blocks.n)
             bid[miss] = ids[inverse]
         self._table.data[bid, local] = rows.to(torch.int32)
 
@@ -253,7 +316,7 @@ class SiteSet:
             found = gather(self._grid, flat).to(torch.int64)
             return torch.where(inside, found, torch.full_like(found, -1))
         bkey, local = self._split(q)
-        bid = self._blocks.lookup(bkey)
+        bid = self._blocks.find(bkey)
         found = self._table.data[bid.clamp(min=0), local].to(torch.int64)
         return torch.where(bid >= 0, found, torch.full_like(found, -1))
 

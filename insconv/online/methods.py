@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from insconv.online.selection import Selection, changed_only, frustum_mask, select_inputs, voxel_centres
-from insconv.online.voxels import GrowArray, VoxelScene
+from insconv.online.voxels import VoxelScene, row_buffer
 from insconv.sparse.coords import pack_grid
 
 INCREMENTAL_METHODS = ("ins", "ins_np", "exact")
@@ -133,17 +133,17 @@ class TouchedBlocks(InputSelection):
         self.reset()
 
     def reset(self) -> None:
-        self._block_keys = GrowArray(np.int64)  # block key of each scene row, in row order
+        self._block_keys = row_buffer((), torch.int64)  # block key of each scene row, in row order
 
     def _block_key(self, grid: np.ndarray) -> np.ndarray:
         return pack_grid(np.floor_divide(grid.astype(np.int64), self.block_size))
 
     def on_apply(self, grid: np.ndarray, is_new: np.ndarray) -> None:
         if len(grid):
-            self._block_keys.extend(self._block_key(grid[is_new]))
+            self._block_keys.append(torch.from_numpy(self._block_key(grid[is_new])))
 
     def nbytes(self) -> int:
-        return self._block_keys.buf.nbytes
+        return self._block_keys.nbytes
 
     def _touched(self, frame_blocks: np.ndarray, resolution: int) -> np.ndarray:
         """Blocks (int64 ``[B, 3]``, unique) overlapped by TSDF blocks ``[T, 3]`` of ``resolution`` voxels."""
@@ -160,7 +160,7 @@ class TouchedBlocks(InputSelection):
 
     def select(self, scene: VoxelScene, view: FrameView) -> NetworkInput:
         tkeys = pack_grid(self._touched(view.frame_blocks, view.block_resolution))
-        rows = torch.from_numpy(np.flatnonzero(np.isin(self._block_keys.view, tkeys)))
+        rows = torch.from_numpy(np.flatnonzero(np.isin(self._block_keys.data.numpy(), tkeys)))
         if view.changed.numel():
             rows = torch.unique(torch.cat([rows, view.changed]))
         grid = scene.grid[rows.numpy()].astype(np.int64)

@@ -40,6 +40,7 @@ from insconv.data.recon.tsdf import (
     check_frame_input,
 )
 from insconv.data.train.groups import change_set_channels
+from insconv.incremental.growth import GrowBuffer
 from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
 from insconv.online.clustering import InstanceClusterer
@@ -48,7 +49,7 @@ from insconv.online.methods import INCREMENTAL_METHODS, FrameView, InputSelectio
 from insconv.online.selection import DEFAULT_THETA
 from insconv.online.semantic_fusion import SemanticFusion
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
-from insconv.online.voxels import GrowArray, VoxelScene
+from insconv.online.voxels import VoxelScene, row_buffer
 
 STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
 JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
@@ -256,36 +257,36 @@ class OnlinePipeline:
         self.scene = VoxelScene(self.recon_config.voxel_size, self.feature_names)
         self.instance_fusion.reset()
         self.semantic_fusion.reset()
-        self._unc = GrowArray(np.float32, fill=np.nan)
-        self._feat: GrowArray | None = None
-        self._logit: GrowArray | None = None
+        self._unc = row_buffer((), torch.float32, fill=float("nan"))
+        self._feat: GrowBuffer | None = None
+        self._logit: GrowBuffer | None = None
         self.selection.reset()
         self.frames = 0  # processed frames with a non-empty reconstruction
         self._started = False
         self._after_refresh = False
 
     def _store(self, rows: Tensor, out: SegmentationOutput) -> None:
-        n, r = len(self.scene), rows.numpy()
+        n = len(self.scene)
         self._unc.resize(n)
-        self._unc.buf[r] = torch.sigmoid(out.uncertainty).numpy()
+        self._unc.data[rows] = torch.sigmoid(out.uncertainty).to(torch.float32)
         if self.keep_features:
             if self._feat is None:
-                self._feat = GrowArray(np.float32, (out.features.shape[1],))
-                self._logit = GrowArray(np.float32, (out.logits.shape[1],))
+                self._feat = row_buffer((out.features.shape[1],), torch.float32)
+                self._logit = row_buffer((out.logits.shape[1],), torch.float32)
             for g, v in ((self._feat, out.features), (self._logit, out.logits)):
                 g.resize(n)
-                g.buf[r] = v.numpy()
+                g.data[rows] = v.to(torch.float32)
 
     @property
     def uncertainty(self) -> np.ndarray:
         """float32 ``[N]`` stored uncertainty probability per voxel (NaN = never predicted)."""
         self._unc.resize(len(self.scene))
-        return self._unc.view
+        return self._unc.data.numpy()
 
     def nbytes(self) -> int:
         """Bytes of per-voxel state: scene, stored outputs, the incremental network's caches and
         the semantic / instance fusion states (the TSDF: :meth:`tsdf_nbytes`)."""
-        extra = sum(g.buf.nbytes for g in (self._unc, self._feat, self._logit) if g is not None)
+        extra = sum(g.nbytes for g in (self._unc, self._feat, self._logit) if g is not None)
         extra += self.selection.nbytes()
         net = self.network.nbytes() if self.config.incremental else 0
         fusion = self.semantic_fusion.nbytes() + self.instance_fusion.nbytes()
@@ -467,8 +468,7 @@ class OnlinePipeline:
             rows = torch.arange(len(self.scene))[order]
         for g in (self._feat, self._logit):
             g.resize(len(self.scene))
-        inc_f = torch.from_numpy(self._feat.view[rows.numpy()])
-        inc_l = torch.from_numpy(self._logit.view[rows.numpy()])
+        inc_f, inc_l = self._feat.data[rows], self._logit.data[rows]
         have = torch.from_numpy(~np.isnan(self.uncertainty[rows.numpy()]))
         err_all = approx_error(inc_f[have], full.features[have], inc_l[have], full.logits[have])
         pos = torch.full((len(self.scene),), -1, dtype=torch.int64)

@@ -19,8 +19,8 @@ import torch
 from torch import Tensor
 
 from insconv.data.labels import IGNORE_INDEX
-from insconv.incremental.growth import GrowBuffer
-from insconv.online._keys import KeyRows, as_tensor, check_keys, query_keys
+from insconv.incremental.growth import GrowBuffer, KeyRows
+from insconv.online._keys import as_tensor, check_keys, query_keys
 
 MODES = ("average", "log", "latest")
 

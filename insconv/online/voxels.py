@@ -1,9 +1,10 @@
 """The growing voxel scene of an online run, fed by per-frame change sets.
 
 Rows are voxels in order of first appearance (row ids never change, so per-voxel state can
-live in plain arrays). A sorted key table maps voxel keys (:func:`insconv.sparse.pack_keys` of
-``(0, x, y, z)``, the keys the fusion modules use) to rows. Storage grows geometrically, so a
-frame costs time proportional to its change set plus an amortised copy, and memory is
+live in append-only buffers, :class:`insconv.incremental.growth.GrowBuffer`). The fusion
+modules' key index (:class:`insconv.incremental.growth.KeyRows`) maps voxel keys
+(:func:`insconv.sparse.pack_keys` of ``(0, x, y, z)``) to rows. Storage grows geometrically, so
+a frame costs time proportional to its change set plus an amortised copy, and memory is
 proportional to the number of voxels only.
 """
 
@@ -15,39 +16,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from insconv.data.labels import IGNORE_INDEX
 from insconv.data.train.groups import change_set_channels, change_set_features
-from insconv.online._keys import insert, lookup
+from insconv.incremental.growth import GrowBuffer, KeyRows
 from insconv.sparse.coords import SPATIAL_BITS, pack_keys
 
 
-class GrowArray:
-    """A numpy array with amortised O(1) appends along axis 0; rows past ``n`` hold ``fill``."""
-
-    def __init__(self, dtype, tail: tuple[int, ...] = (), fill=0) -> None:
-        self.fill = fill
-        self.buf = np.full((16, *tail), fill, dtype=dtype)
-        self.n = 0
-
-    def reserve(self, n: int) -> None:
-        if n > self.buf.shape[0]:
-            cap = max(n, 2 * self.buf.shape[0])
-            new = np.full((cap, *self.buf.shape[1:]), self.fill, dtype=self.buf.dtype)
-            new[: self.n] = self.buf[: self.n]
-            self.buf = new
-
-    def resize(self, n: int) -> None:
-        """Grow to at least ``n`` rows (new rows hold ``fill``)."""
-        self.reserve(n)
-        self.n = max(self.n, n)
-
-    def extend(self, values: np.ndarray) -> None:
-        self.reserve(self.n + len(values))
-        self.buf[self.n : self.n + len(values)] = values
-        self.n += len(values)
-
-    @property
-    def view(self) -> np.ndarray:
-        return self.buf[: self.n]
+def row_buffer(row_shape: tuple[int, ...], dtype: torch.dtype, fill: float | int = 0) -> GrowBuffer:
+    """A CPU buffer of per-voxel rows of an online run (doubling capacity, numpy views via ``.data.numpy()``)."""
+    return GrowBuffer(row_shape, dtype, "cpu", fill=fill, growth=2.0, min_capacity=16)
 
 
 class VoxelScene:
@@ -64,37 +41,36 @@ class VoxelScene:
         change_set_channels(feature_names)  # refuses names a change set does not carry
         self.voxel_size = float(voxel_size)
         self.feature_names = tuple(feature_names)
-        self._grid = GrowArray(np.int32, (3,))
-        self._colors = GrowArray(np.uint8, (3,))
-        self._tsdf = GrowArray(np.float32)
-        self._semantic = GrowArray(np.int64, fill=-100)
-        self._instance = GrowArray(np.int64)
-        self._sorted = torch.zeros(0, dtype=torch.int64)  # sorted keys
-        self._rows = torch.zeros(0, dtype=torch.int64)  # row of each sorted key
+        self._grid = row_buffer((3,), torch.int32)
+        self._colors = row_buffer((3,), torch.uint8)
+        self._tsdf = row_buffer((), torch.float32)
+        self._semantic = row_buffer((), torch.int64, fill=IGNORE_INDEX)
+        self._instance = row_buffer((), torch.int64)
+        self._index = KeyRows()
 
     def __len__(self) -> int:
-        return self._grid.n
+        return self._index.n
 
     # ------------------------------------------------------------------ views
     @property
     def grid(self) -> np.ndarray:
         """int32 ``[N, 3]`` voxel grid coordinates (row order)."""
-        return self._grid.view
+        return self._grid.data.numpy()
 
     @property
     def colors(self) -> np.ndarray:
         """uint8 ``[N, 3]`` latest colours."""
-        return self._colors.view
+        return self._colors.data.numpy()
 
     @property
     def gt_semantic(self) -> np.ndarray:
         """int64 ``[N]`` ground-truth ScanNet-20 labels (-100 = unknown / ignore)."""
-        return self._semantic.view
+        return self._semantic.data.numpy()
 
     @property
     def gt_instance(self) -> np.ndarray:
         """int64 ``[N]`` ground-truth instance ids (0 = none)."""
-        return self._instance.view
+        return self._instance.data.numpy()
 
     @property
     def centres(self) -> np.ndarray:
@@ -113,14 +89,11 @@ class VoxelScene:
     def features(self, rows: Tensor | None = None) -> Tensor:
         """float32 ``[M, C]`` network input features of ``rows`` (default all)."""
         idx = slice(None) if rows is None else rows.numpy()
-        return change_set_features(self.feature_names, self._colors.view[idx], self._tsdf.view[idx])
+        return change_set_features(self.feature_names, self.colors[idx], self._tsdf.data.numpy()[idx])
 
     def rows_of(self, keys: Tensor) -> Tensor:
         """Row (int64 ``[M]``) of each voxel key, -1 where unknown."""
-        pos, found = lookup(self._sorted, keys.to(torch.int64))
-        if self._sorted.numel() == 0:
-            return torch.full_like(keys, -1, dtype=torch.int64)
-        return torch.where(found, self._rows[pos], torch.full_like(pos, -1))
+        return self._index.find(keys.to(torch.int64))
 
     def neighbourhood(self, rows: Tensor, radius: int) -> Tensor:
         """Sorted unique rows int64 ``[M']`` of the voxels within Chebyshev distance ``radius``
@@ -163,29 +136,19 @@ class VoxelScene:
         rows = self.rows_of(keys)
         is_new = rows < 0
         if bool(is_new.any()):
-            nn = int(is_new.sum())
-            n0 = len(self)
-            new_rows = torch.arange(n0, n0 + nn, dtype=torch.int64)
-            rows[is_new] = new_rows
+            rows[is_new] = self._index.add(keys[is_new])
             sel = is_new.numpy()
-            self._grid.extend(np.asarray(grid, np.int32)[sel])
-            self._colors.extend(np.asarray(colors)[sel])
-            self._tsdf.extend(np.asarray(tsdf)[sel])
-            self._semantic.extend(np.asarray(semantic, np.int64)[sel])
-            self._instance.extend(np.asarray(instance, np.int64)[sel])
-            table, old_pos, new_pos = insert(self._sorted, keys[is_new])
-            row_of = torch.empty(table.numel(), dtype=torch.int64)
-            row_of[old_pos] = self._rows
-            row_of[new_pos] = new_rows
-            self._sorted, self._rows = table, row_of
+            for buf, values in ((self._grid, grid), (self._colors, colors), (self._tsdf, tsdf),
+                                (self._semantic, semantic), (self._instance, instance)):  # fmt: skip
+                buf.append(torch.from_numpy(np.asarray(values)[sel]))
         old = ~is_new
         if bool(old.any()):
             r, sel = rows[old].numpy(), old.numpy()
-            self._colors.buf[r] = np.asarray(colors)[sel]
-            self._tsdf.buf[r] = np.asarray(tsdf)[sel]
+            self._colors.data.numpy()[r] = np.asarray(colors)[sel]
+            self._tsdf.data.numpy()[r] = np.asarray(tsdf)[sel]
         return rows, is_new
 
     def nbytes(self) -> int:
         """Bytes held by the voxel arrays and the key table."""
         arrays = (self._grid, self._colors, self._tsdf, self._semantic, self._instance)
-        return sum(a.buf.nbytes for a in arrays) + 8 * (self._sorted.numel() + self._rows.numel())
+        return sum(a.nbytes for a in arrays) + self._index.nbytes

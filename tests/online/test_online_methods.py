@@ -64,6 +64,6 @@ def test_touched_blocks_cover_the_tsdf_blocks():
 def test_block_keys_follow_new_rows_and_reset():
     sel = TouchedBlocks(block_size=4)
     sel.on_apply(np.array([[0, 0, 0], [5, 0, 0], [1, 1, 1]]), np.array([True, True, False]))
-    assert len(sel._block_keys.view) == 2 and sel.nbytes() > 0
+    assert sel._block_keys.n == 2 and sel.nbytes() > 0
     sel.reset()
-    assert len(sel._block_keys.view) == 0
+    assert sel._block_keys.n == 0

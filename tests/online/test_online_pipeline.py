@@ -116,7 +116,7 @@ def test_blocks_are_inferred_on_their_own(seq):
         local = torch.from_numpy(grid[rows.numpy()] - blk[rows.numpy()] * 8).to(torch.int32)
         coords = torch.cat([torch.zeros(len(rows), 1, dtype=torch.int32), local], 1)
         out, order = pipe.network.forward(coords, pipe.scene.features(rows))
-        stored = torch.from_numpy(pipe._logit.view[rows[order].numpy()])
+        stored = pipe._logit.data[rows[order]]
         assert torch.allclose(stored, out.logits, atol=1e-5)
         checked += 1
     assert checked == 3

@@ -133,7 +133,7 @@ def test_bad_constructor_raises():
 
 
 def test_key_rows_match_a_dictionary_across_merges():
-    from insconv.online._keys import KeyRows
+    from insconv.incremental.growth import KeyRows
 
     rows = KeyRows()
     rows.MIN_RECENT = 16  # merge often
