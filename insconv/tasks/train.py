@@ -18,6 +18,7 @@ import lightning as L
 import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.strategies.launchers.multiprocessing import _MultiProcessingLauncher
 from omegaconf import DictConfig
 
 from insconv.json_io import write_json
@@ -66,6 +67,10 @@ def train(cfg: DictConfig) -> float:
     best = ckpt.best_model_path if ckpt is not None else ""
     if cfg.get("validate_best", True) and best and not trainer.fast_dev_run:
         log.info("validating the best checkpoint %s", best)
+        if isinstance(getattr(trainer.strategy, "launcher", None), _MultiProcessingLauncher):
+            # ddp_spawn starts new processes whose loggers would rewrite the fit's files (Lightning's
+            # CSV writer then fails on the header); the metrics go to train.json
+            trainer.loggers = []
         trainer.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
         metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
     name = cfg.get("optimized_metric")

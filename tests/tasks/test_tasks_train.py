@@ -98,11 +98,12 @@ def test_kill_and_resume_gives_the_same_next_epoch_state(tiny_cache_dir, tmp_pat
 
 
 def test_ddp_two_cpu_processes(tiny_cache_dir, tmp_path):
-    value, out = _run(tmp_path, tiny_cache_dir, "trainer=ddp_cpu", "trainer.max_epochs=1", "validate_best=false",
+    value, out = _run(tmp_path, tiny_cache_dir, "trainer=ddp_cpu", "trainer.max_epochs=1",
                       "trainer.check_val_every_n_epoch=1", "data.batch_size=2")  # fmt: skip
     assert math.isfinite(value)
     summary = json.loads((out / "train.json").read_text())
     assert summary["global_step"] == 2  # 4 train scenes, 2 groups per step: one in each process
+    assert summary["value"] == summary["metrics"]["val/miou"]  # the best checkpoint validated in new processes
     ckpt = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)
     assert ckpt["global_step"] == 2
 
