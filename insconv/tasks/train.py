@@ -67,12 +67,15 @@ def train(cfg: DictConfig) -> float:
     best = ckpt.best_model_path if ckpt is not None else ""
     if cfg.get("validate_best", True) and best and not trainer.fast_dev_run:
         log.info("validating the best checkpoint %s", best)
+        validator = trainer
         if isinstance(getattr(trainer.strategy, "launcher", None), _MultiProcessingLauncher):
-            # ddp_spawn starts new processes whose loggers would rewrite the fit's files (Lightning's
-            # CSV writer then fails on the header); the metrics go to train.json
-            trainer.loggers = []
-        trainer.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
-        metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+            # ddp_spawn would start new processes for it, whose loggers rewrite the fit's files and whose
+            # metrics (2026-12-22, a 160-epoch run) disagreed with the fit's for the same checkpoint:
+            # validate here, in one process, as eval.py does; the metrics go to train.json
+            validator = L.Trainer(accelerator=trainer.accelerator, devices=1, logger=False, enable_progress_bar=False,
+                                  enable_model_summary=False, callbacks=[TorchThreads(cfg.get("threads"))])  # fmt: skip
+        validator.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
+        metrics.update({k: float(v) for k, v in validator.callback_metrics.items()})
     name = cfg.get("optimized_metric")
     if name and name not in metrics:
         raise ValueError(f"optimized_metric {name!r} was not logged; have {sorted(metrics)}")

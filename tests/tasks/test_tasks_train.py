@@ -103,7 +103,11 @@ def test_ddp_two_cpu_processes(tiny_cache_dir, tmp_path):
     assert math.isfinite(value)
     summary = json.loads((out / "train.json").read_text())
     assert summary["global_step"] == 2  # 4 train scenes, 2 groups per step: one in each process
-    assert summary["value"] == summary["metrics"]["val/miou"]  # the best checkpoint validated in new processes
+    assert summary["value"] == summary["metrics"]["val/miou"]
+    # the best checkpoint, validated again after the fit (in this process), scores what it scored in the fit
+    history = (out / "metrics_history.csv").read_text().splitlines()
+    col = history[0].split(",").index("val/miou")
+    assert max(float(r.split(",")[col]) for r in history[1:] if r.split(",")[col]) == pytest.approx(value, abs=1e-6)
     ckpt = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)
     assert ckpt["global_step"] == 2
 
