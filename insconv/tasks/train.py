@@ -69,9 +69,11 @@ def train(cfg: DictConfig) -> float:
         log.info("validating the best checkpoint %s", best)
         validator = trainer
         if isinstance(getattr(trainer.strategy, "launcher", None), _MultiProcessingLauncher):
-            # ddp_spawn would start new processes for it, whose loggers rewrite the fit's files and whose
-            # metrics (2026-12-22, a 160-epoch run) disagreed with the fit's for the same checkpoint:
-            # validate here, in one process, as eval.py does; the metrics go to train.json
+            # After a ddp_spawn fit, validating with this process's module scored the best checkpoint
+            # far below the fit and eval.py (12.7 and 14.7 % against 19.5 and 20.7 %, two runs of 80-160
+            # epochs, 2026-12-22; short runs agree), and new spawned processes' loggers rewrite the
+            # fit's files: a fresh module and data module on one device, as eval.py, agree with both
+            datamodule, model, _ = build(cfg)
             validator = L.Trainer(accelerator=trainer.accelerator, devices=1, logger=False, enable_progress_bar=False,
                                   enable_model_summary=False, callbacks=[TorchThreads(cfg.get("threads"))])  # fmt: skip
         validator.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
