@@ -112,6 +112,16 @@ def test_ddp_two_cpu_processes(tiny_cache_dir, tmp_path):
     assert ckpt["global_step"] == 2
 
 
+def test_ddp_is_deterministic_for_a_seed(tiny_cache_dir, tmp_path):
+    args = ("trainer=ddp_cpu", "trainer.max_epochs=1", "validate_best=false", "data.batch_size=2")
+    states = []
+    for name in ("a", "b"):
+        _, out = _run(tmp_path, tiny_cache_dir, *args, name=name)
+        states.append(torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"])
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
 def _multirun(tmp_path, cache, *args, timeout=600):
     ov = [o for o in tiny_overrides(cache, tmp_path) if not o.startswith(("hydra.run.dir", "paths.output_dir"))]
     env = dict(os.environ, WANDB_MODE="offline", HYDRA_FULL_ERROR="1", PYTHONPATH=str(REPO / "tests"))
