@@ -11,7 +11,7 @@ import torch.distributed as dist
 from lightning.pytorch.plugins.layer_sync import LayerSync
 from torch.nn import Module
 
-from insconv.sparse import SparseBatchNorm
+from insconv.sparse import SparseBatchNorm, data_parallel_world
 
 
 class SparseBatchNormSync(LayerSync):
@@ -20,7 +20,7 @@ class SparseBatchNormSync(LayerSync):
     its collectives never interleave with DDP's gradient all-reduce)."""
 
     def apply(self, model: Module) -> Module:
-        if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+        if data_parallel_world() == 1:
             return model
         group = dist.new_group()
         dist.barrier(group)  # every process has joined the group before any leaves or uses it

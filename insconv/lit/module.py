@@ -29,6 +29,7 @@ from insconv.losses import InsConvLoss, LossTargets, uncertainty_targets
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
 from insconv.models import InsConvNet, SegmentationOutput, average_running_statistics, recalibrate_batchnorm
 from insconv.online.clustering import InstanceClusterer
+from insconv.sparse import data_parallel_world
 
 log = logging.getLogger(__name__)
 
@@ -205,9 +206,10 @@ class InsConvLitModule(LightningModule):
 
     def _gather_instances(self) -> None:
         """With several processes, every one gets the scenes of all (AP is not a mean over them)."""
-        if self.val_instances is None or not (dist.is_available() and dist.is_initialized()):
+        world = data_parallel_world()
+        if self.val_instances is None or world == 1:
             return
-        parts: list = [None] * dist.get_world_size()
+        parts: list = [None] * world
         dist.all_gather_object(parts, self.val_instances.summaries())
         self.val_instances.reset()
         for p in parts:

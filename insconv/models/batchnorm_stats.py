@@ -8,7 +8,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from insconv.sparse import SparseTensor
+from insconv.sparse import SparseTensor, data_parallel_world
 
 
 @torch.no_grad()
@@ -44,9 +44,9 @@ def average_running_statistics(net: nn.Module) -> bool:
     """Data-parallel processes: set every BatchNorm's running mean / variance of ``net`` to their
     average over the processes (after each recalibrated its own, equally many inputs, this is the
     equal-weight average over all of them). True when there was more than one process."""
-    if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+    world = data_parallel_world()
+    if world == 1:
         return False
-    world = dist.get_world_size()
     for m in net.modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.track_running_stats:
             for buf in (m.running_mean, m.running_var):

@@ -11,6 +11,7 @@ from insconv.sparse.nn import (
     SparseReLU,
     SparseUpConv3d,
     SubMConv3d,
+    data_parallel_world,
 )
 from insconv.sparse.tensor import KernelMapCache, SparseTensor, add, cat, same_sites
 from insconv.sparse.voxelize import devoxelize, voxel_majority, voxelize
@@ -18,7 +19,7 @@ from insconv.sparse.voxelize import devoxelize, voxel_majority, voxelize
 __all__ = [
     "CoordIndex", "KernelMap", "KernelMapCache", "SparseBatchNorm", "SparseDownConv3d",
     "SparseLeakyReLU", "SparseLinear", "SparseReLU", "SparseTensor", "SparseUpConv3d",
-    "SubMConv3d", "add", "cat", "check_coords", "devoxelize", "downsample", "kernel_offsets",
+    "SubMConv3d", "add", "cat", "check_coords", "data_parallel_world", "devoxelize", "downsample", "kernel_offsets",
     "pack_keys", "same_sites", "sparse_conv", "submanifold_map", "unpack_keys", "voxel_majority",
     "voxelize",
 ]

@@ -86,6 +86,11 @@ class SparseLinear(nn.Module):
         return x.replace(self.linear(x.feats))
 
 
+def data_parallel_world() -> int:
+    """Processes of the default ``torch.distributed`` group (1 when none is initialised)."""
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
 class SparseBatchNorm(nn.BatchNorm1d):
     """BatchNorm over all sites of the batch (statistics per channel).
 
@@ -120,9 +125,10 @@ def _synced_batch_norm(bn: nn.BatchNorm1d, x: Tensor, group) -> Tensor:
     world, rank = dist.get_world_size(group), dist.get_rank(group)
     c = x.shape[1]
     xf = x.to(torch.promote_types(x.dtype, torch.float32))
+    xd = xf.double()
     n = float(x.shape[0])
-    mean_r = xf.double().mean(0) if n else xf.new_zeros(c, dtype=torch.float64)
-    m2_r = ((xf.double() - mean_r) ** 2).sum(0)
+    mean_r = xd.mean(0) if n else xd.new_zeros(c)
+    m2_r = ((xd - mean_r) ** 2).sum(0)
     own = torch.cat([mean_r.new_tensor([n]), mean_r, m2_r])
     table = torch.zeros(world, 2 * c + 1, dtype=torch.float64, device=x.device)
     table = all_reduce(table.index_copy(0, torch.tensor([rank], device=x.device), own[None]), group=group)

@@ -28,8 +28,8 @@ from insconv.tasks._hydra import instantiate_group, output_dir, to_primitive
 log = logging.getLogger(__name__)
 
 
-def build(cfg: DictConfig) -> tuple[Any, Any, Any]:
-    """(datamodule, LightningModule, Trainer) from the config."""
+def build_data_and_model(cfg: DictConfig) -> tuple[Any, Any]:
+    """(datamodule, LightningModule) from the config."""
     datamodule = instantiate(cfg.data)
     in_channels = cfg.model.get("in_channels")
     if in_channels is None:
@@ -39,7 +39,12 @@ def build(cfg: DictConfig) -> tuple[Any, Any, Any]:
             f"model.in_channels={in_channels} but data.features {list(cfg.data.features)} give "
             f"{datamodule.in_channels} channels (leave model.in_channels null)"
         )
-    model = instantiate(cfg.model, in_channels=int(in_channels), loss=to_primitive(cfg.get("loss")))
+    return datamodule, instantiate(cfg.model, in_channels=int(in_channels), loss=to_primitive(cfg.get("loss")))
+
+
+def build(cfg: DictConfig) -> tuple[Any, Any, Any]:
+    """(datamodule, LightningModule, Trainer) from the config."""
+    datamodule, model = build_data_and_model(cfg)
     callbacks = instantiate_group(cfg.get("callbacks"), "callbacks")
     callbacks.append(TorchThreads(cfg.get("threads")))
     loggers = instantiate_group(cfg.get("logger"), "logger")
@@ -73,7 +78,7 @@ def train(cfg: DictConfig) -> float:
             # far below the fit and eval.py (12.7 and 14.7 % against 19.5 and 20.7 %, two runs of 80-160
             # epochs, 2026-12-22; short runs agree), and new spawned processes' loggers rewrite the
             # fit's files: a fresh module and data module on one device, as eval.py, agree with both
-            datamodule, model, _ = build(cfg)
+            datamodule, model = build_data_and_model(cfg)
             validator = L.Trainer(accelerator=trainer.accelerator, devices=1, logger=False, enable_progress_bar=False,
                                   enable_model_summary=False, callbacks=[TorchThreads(cfg.get("threads"))])  # fmt: skip
         validator.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
