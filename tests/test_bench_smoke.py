@@ -101,3 +101,30 @@ def test_results_script_trains_exports_and_tabulates_over_seeds(tiny_cache_dir, 
     assert "## Table 6" in text and "Not run" not in text and " +- " in text
     summary = json.loads((tmp_path / "out" / "ablation" / "ablation.json").read_text())
     assert [s["seed"] for s in summary["model_sets"]] == [1, 2]
+
+
+def test_image2d_baseline_runs(tmp_path):
+    """The 2D-only baseline on two tiny scans: features computed into the cache, one row per split and level."""
+    import torch
+    from data.roomkit import write_tiny_scan
+
+    from insconv.data.train.datamodule import InsConvDataModule
+    from insconv.image import ImageSegNet
+
+    raw = tmp_path / "raw"
+    for i, name in enumerate(["scene0000_00", "scene0001_00"]):
+        write_tiny_scan(raw, name, seed=i, n=6)
+    (raw / "scannetv2_train.txt").write_text("scene0000_00\n")
+    (raw / "scannetv2_val.txt").write_text("scene0001_00\n")
+    InsConvDataModule(dataset="scannet", root=str(raw), raw_root=str(raw), cache_dir=str(tmp_path / "cache"),
+                      voxel_size=0.1).prepare_data()  # fmt: skip
+    ckpt = tmp_path / "image2d.pt"
+    torch.save(ImageSegNet(width=4, depth=2).state_dict(), ckpt)
+    out = tmp_path / "baseline.json"
+    res = subprocess.run([sys.executable, str(BENCH / "image2d_baseline.py"), "--checkpoint", str(ckpt), "--root",
+                          str(raw), "--cache", str(tmp_path / "cache"), "--pixel-frame-step", "3", "--json", str(out)],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "| train | 1 |" in res.stdout and "| val | 1 |" in res.stdout and "| 1.000 |" in res.stdout, res.stdout
+    val = json.loads(out.read_text())["splits"]["val"]
+    assert val["pixels"]["frames"] == 2 and 0.8 < val["levels"]["1.000"]["hit"] <= 1.0

@@ -10,7 +10,7 @@ train_split: train
 val_split: val
 val_fraction: 0.2         # hash split when there are no split files
 voxel_size: 0.05
-features: [color]         # color (3) | normal (3) | tsdf (1): model.in_channels follows
+features: [color]         # color (3) | normal (3) | tsdf (1) | image2d (41, needs image2d): model.in_channels follows
 num_partial: 2            # K partial scenes per group
 completeness:             # level distribution of the partial scenes (nearest cached level)
   distribution: uniform   # uniform | beta | choice
@@ -44,3 +44,5 @@ seed: ${seed}
 max_scenes: null
 synthetic: null           # SyntheticConfig fields of the set to build (null: 24 train / 6 val, 5 cm)
 build_workers: 2          # processes building the synthetic set on first use
+image2d: null             # the 2D network for the image2d input (experiment=synthetic_image2d):
+                          # {_target_: insconv.lit.checkpoint.image_features, checkpoint: <2D ckpt>, frame_step: 1}

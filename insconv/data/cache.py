@@ -7,6 +7,8 @@ Layout of `<cache>/<scene>/`::
     segment20.npy int16 [N] (ScanNet-20, -100 ignore)  instance.npy int32 [N] (0 none)
     recon/<level>/  grid.npy int32 [M,3], coord, color, normal, tsdf.npy, weight.npy float32 [M],
                     segment20, instance  (level = fraction of the trajectory, e.g. "0.250")
+    recon/<level>/image2d_<tag>.npy float16 [M, 41]  image features of the 2D network <tag>
+                    (``Scene.image2d``; added later by :mod:`insconv.image.scene_features`)
     recon/1.000/first_frame.npy int32 [M]  frame index at which each voxel appeared
     frame_stats.npz  new, changed int64 [T]; seconds float64 [T]
     meta.json        {"version", "params", "stats", ...}   written last: its presence marks done
@@ -193,11 +195,34 @@ def is_fresh(folder: str | Path, params: CacheParams) -> bool:
     return m["version"] == CACHE_VERSION and m["params"] == json.loads(json.dumps(params.to_json()))
 
 
-class SceneCache:
-    """Reader of a cache root (one sub-folder per scene)."""
+def image_feature_file(tag: str) -> str:
+    """File name, in a level folder, of the image features of the 2D network ``tag``."""
+    return f"image2d_{tag}.npy"
 
-    def __init__(self, root: str | Path) -> None:
+
+def write_image_features(folder: str | Path, level: float, tag: str, features: np.ndarray) -> Path:
+    """Atomically write float16 image features ``[M, IMAGE2D_CHANNELS]`` of one level of a cached scene."""
+    d = Path(folder) / "recon" / level_tag(level)
+    if not d.is_dir():
+        raise ValueError(f"{d}: missing level folder")
+    p = d / image_feature_file(tag)
+    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.save(f, np.asarray(features, np.float16), allow_pickle=False)
+    os.replace(tmp, p)
+    return p
+
+
+class SceneCache:
+    """Reader of a cache root (one sub-folder per scene).
+
+    image2d: tag of the 2D network whose image features (``Scene.image2d``) the reconstructed
+    scenes carry (None: none).
+    """
+
+    def __init__(self, root: str | Path, image2d: str | None = None) -> None:
         self.root = Path(root)
+        self.image2d = image2d
 
     def names(self) -> list[str]:
         """Scenes with a current-version meta.json."""
@@ -230,7 +255,23 @@ class SceneCache:
         d = self.root / name / "recon" / level_tag(level)
         if not d.is_dir():
             raise ValueError(f"{d}: missing level {level} (have {self.levels(name)})")
-        return _load_scene(d, name, vs)
+        scene = _load_scene(d, name, vs)
+        if self.image2d is None:
+            return scene
+        p = d / image_feature_file(self.image2d)
+        if not p.is_file():
+            raise ValueError(f"{p}: missing file (image features of the 2D network {self.image2d}: the data "
+                             "module's prepare_data computes them)")  # fmt: skip
+        try:
+            return scene.with_(image2d=_load_array(p).astype(np.float32))
+        except ValueError as e:
+            raise ValueError(f"{p}: {e}") from None
+
+    def has_image_features(self, name: str, tag: str) -> bool:
+        """Whether every level of a scene has the image features of the 2D network ``tag``."""
+        levels = self.levels(name)
+        return bool(levels) and all(
+            (self.root / name / "recon" / level_tag(lv) / image_feature_file(tag)).is_file() for lv in levels)
 
     def complete(self, name: str) -> Scene:
         return self.partial(name, 1.0)

@@ -16,6 +16,10 @@ import numpy as np
 
 from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES
 
+IMAGE2D_CHANNELS = 2 * NUM_CLASSES + 1
+"""Per-voxel image feature: mean and max of the 2D network's class probabilities over the pixels
+that hit the voxel, and log(1 + number of those pixels)."""
+
 
 def _check_array(
     owner: str, field: str, value: Any, dtype: np.dtype, shape: tuple[int | None, ...]
@@ -44,6 +48,8 @@ class Scene:
         grid: int32 [N,3] integer voxel coordinates (coords = grid * voxel_size), optional.
         voxel_size: grid spacing in metres when `grid` is given.
         name: scene name.
+        image2d: float32 [N, IMAGE2D_CHANNELS] the 2D network's class probabilities over every
+            pixel that hit the voxel (mean, max, log(1 + pixels)), optional.
     """
 
     coords: np.ndarray
@@ -56,6 +62,7 @@ class Scene:
     grid: np.ndarray | None = None
     voxel_size: float | None = None
     name: str = ""
+    image2d: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -74,6 +81,8 @@ class Scene:
             v = getattr(self, f)
             if v is not None:
                 _check_array(owner, f, v, np.dtype(np.float32), (n,))
+        if self.image2d is not None:
+            _check_array(owner, "image2d", self.image2d, np.dtype(np.float32), (n, IMAGE2D_CHANNELS))
         if self.grid is not None:
             _check_array(owner, "grid", self.grid, np.dtype(np.int32), (n, 3))
             if self.voxel_size is None or not self.voxel_size > 0:

@@ -1,4 +1,5 @@
-"""Read a trained network without Lightning or Hydra.
+"""Read a trained network without Lightning or Hydra: the 3D network (:func:`read_network`) and the
+2D one (:func:`read_image_network`).
 
 Three kinds of file, all read with ``weights_only=True``: a training checkpoint of
 :class:`insconv.lit.module.InsConvLitModule` (weights under ``state_dict["net.*"]``, the
@@ -10,6 +11,7 @@ arguments come from, by precedence: an explicit model config, the checkpoint's
 
 from __future__ import annotations
 
+import hashlib
 import re
 from pathlib import Path
 from typing import Any
@@ -17,6 +19,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file
 
+from insconv.image import ImageSegNet
+from insconv.image.scene_features import ImageFeatures
 from insconv.incremental.artifact import ArtifactError, check_model_config, check_state_dict
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
 
@@ -109,3 +113,50 @@ def read_network(
         raise CheckpointError(f"{e}; is it a checkpoint of another model?") from e
     net.load_state_dict(state)
     return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg, "hyper_parameters": hparams}
+
+
+IMAGE_NET_KEYS = ("in_channels", "num_classes", "width", "depth")
+
+
+def infer_image_config(state: dict[str, torch.Tensor]) -> dict[str, int] | None:
+    """ImageSegNet arguments from the keys and shapes of its state dict (None if not one)."""
+    try:
+        first, head = state["down.0.0.0.weight"], state["head.weight"]
+    except KeyError:
+        return None
+    depth = len({m.group(1) for k in state if (m := re.match(r"down\.(\d+)\.", k))})
+    return {"in_channels": int(first.shape[1]), "num_classes": int(head.shape[0]), "width": int(first.shape[0]),
+            "depth": depth}
+
+
+def read_image_network(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[ImageSegNet, dict]:
+    """The 2D network of a training checkpoint of :class:`insconv.lit.image_module.ImageSegLitModule` or of
+    a state dict (eval mode), and its record (``checkpoint``, ``kind``, ``config``, ``sha1``: of the file).
+    Raises :class:`CheckpointError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"{p}: checkpoint file not found")
+    state, hparams, kind = _read_state(p, "net.", map_location)
+    inferred = infer_image_config(state)
+    if inferred is None:
+        raise CheckpointError(f"{p}: not an ImageSegNet state dict (no down.0 / head weights); is it a checkpoint "
+                              "of the 3D network? (train the 2D one with experiment=image2d)")  # fmt: skip
+    cfg = {**inferred, **{k: int(hparams[k]) for k in IMAGE_NET_KEYS if hparams.get(k) is not None}}
+    net = ImageSegNet(**cfg)
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(f"{p}: weights do not fit ImageSegNet{cfg} ({e})") from e
+    digest = hashlib.sha1(p.read_bytes()).hexdigest()
+    return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg, "sha1": digest}
+
+
+def image_features(checkpoint: str | None, frame_step: int = 1, batch_size: int = 8,
+                   device: str = "cpu") -> ImageFeatures:  # fmt: skip
+    """:class:`insconv.image.scene_features.ImageFeatures` of a 2D checkpoint (``data.image2d``), tagged by the
+    first 12 hex digits of the file's SHA-1."""
+    if not checkpoint:
+        raise CheckpointError("data.image2d.checkpoint: not set; train the 2D network first (python train.py "
+                              "experiment=image2d) and pass its best checkpoint")  # fmt: skip
+    net, record = read_image_network(checkpoint)
+    return ImageFeatures(net, record["sha1"][:12], frame_step=frame_step, batch_size=batch_size, device=device)

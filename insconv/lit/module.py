@@ -10,7 +10,6 @@ for the loss, optimizer and scheduler), so ``save_hyperparameters`` stores primi
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -23,8 +22,9 @@ from torch import Tensor
 from torchmetrics import MeanMetric, SumMetric
 from torchmetrics.classification import BinaryAUROC
 
-from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES, SCANNET20_CLASSES, THING_CLASSES
+from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES, THING_CLASSES
 from insconv.data.train.collate import GroupBatch
+from insconv.lit.common import configure_optimizers, finite, plain_spec, resolve_class_names, semantic_log
 from insconv.losses import InsConvLoss, LossTargets, uncertainty_targets
 from insconv.metrics import InstanceAPEvaluator, SemanticMetrics
 from insconv.models import InsConvNet, SegmentationOutput, average_running_statistics, recalibrate_batchnorm
@@ -36,15 +36,6 @@ log = logging.getLogger(__name__)
 LOGGED_TERMS = ("total", "semantic", "discriminative", "disc_pull", "disc_push", "disc_reg",
                 "uncertainty", "consistency", "uncertainty_pos_rate")  # fmt: skip
 PROGRESS_BAR_METRICS = ("val/miou", "val/ap50", "val/semantic")
-DEFAULT_OPTIMIZER = {"_target_": "torch.optim.AdamW", "lr": 1e-3, "weight_decay": 1e-4}
-
-
-def _spec(d: dict | None, what: str) -> dict | None:
-    if d is None:
-        return None
-    if not isinstance(d, dict):
-        raise ValueError(f"{what}: expected a plain dict (use _convert_: all), got {type(d).__name__}")
-    return dict(d)
 
 
 class InsConvLitModule(LightningModule):
@@ -85,17 +76,14 @@ class InsConvLitModule(LightningModule):
         bn_recalibration: int = 32,
     ) -> None:
         super().__init__()
-        loss, optimizer, scheduler = _spec(loss, "loss"), _spec(optimizer, "optimizer"), _spec(scheduler, "scheduler")
-        if class_names is None:
-            class_names = list(SCANNET20_CLASSES[:num_classes]) if num_classes <= NUM_CLASSES else None
-        class_names = [str(c) for c in class_names] if class_names is not None else [str(i) for i in range(num_classes)]
-        if len(class_names) != num_classes:
-            raise ValueError(f"class_names: {len(class_names)} names for {num_classes} classes")
+        loss, optimizer = plain_spec(loss, "loss"), plain_spec(optimizer, "optimizer")
+        scheduler = plain_spec(scheduler, "scheduler")
+        class_names = resolve_class_names(class_names, num_classes)
         self.save_hyperparameters(
             {"in_channels": int(in_channels), "m": int(m), "levels": int(levels), "reps": int(reps),
              "num_classes": int(num_classes), "embed_dim": int(embed_dim), "loss": loss,
              "optimizer": optimizer, "scheduler": scheduler, "class_names": class_names,
-             "ignore_index": int(ignore_index), "clustering": _spec(clustering, "clustering"),
+             "ignore_index": int(ignore_index), "clustering": plain_spec(clustering, "clustering"),
              "min_region_size": int(min_region_size), "bn_recalibration": int(bn_recalibration)}  # fmt: skip
         )
         self.net = InsConvNet(int(in_channels), int(m), int(levels), int(reps), int(num_classes), int(embed_dim))
@@ -164,8 +152,8 @@ class InsConvLitModule(LightningModule):
 
     def on_train_epoch_end(self) -> None:
         s = self.train_complete.compute()
-        self.log("train/miou", _finite(s["miou"]), sync_dist=True, prog_bar=True)
-        self.log("train/oacc", _finite(s["oacc"]), sync_dist=True)
+        self.log("train/miou", finite(s["miou"]), sync_dist=True, prog_bar=True)
+        self.log("train/oacc", finite(s["oacc"]), sync_dist=True)
         self.train_complete.reset()
 
     def on_validation_epoch_start(self) -> None:
@@ -220,23 +208,15 @@ class InsConvLitModule(LightningModule):
         self._gather_instances()
         if self.val_instances is not None and len(self.val_instances):
             ap = self.val_instances.compute()
-            log.update({f"val/{k}": _finite(torch.tensor(ap[k])) for k in ("ap", "ap50", "ap25")})
+            log.update({f"val/{k}": finite(torch.tensor(ap[k])) for k in ("ap", "ap50", "ap25")})
             self.val_instances.reset()
         for k in LOGGED_TERMS:
             log[f"val/{k}"] = self.val_terms[k].compute()
             self.val_terms[k].reset()
-        for prefix, metric in (("", self.val_complete), ("_partial", self.val_partial)):
-            s = metric.compute()
-            log[f"val/miou{prefix}"] = _finite(s["miou"])
-            log[f"val/macc{prefix}"] = _finite(s["macc"])
-            log[f"val/oacc{prefix}"] = _finite(s["oacc"])
-            if not prefix:
-                for c, name in enumerate(self.class_names):
-                    if not math.isnan(float(s["iou"][c])):
-                        log[f"val_iou/{name.replace(' ', '_')}"] = float(s["iou"][c])
-                    if not math.isnan(float(s["acc"][c])):
-                        log[f"val_acc/{name.replace(' ', '_')}"] = float(s["acc"][c])
-            metric.reset()
+        log.update(semantic_log(self.val_complete.compute(), "val", self.class_names))
+        log.update({f"{k}_partial": v for k, v in semantic_log(self.val_partial.compute(), "val").items()})
+        self.val_complete.reset()
+        self.val_partial.reset()
         pos, count = float(self.val_unc_pos.compute()), float(self.val_unc_count.compute())
         if 0 < pos < count:  # AUROC is defined only with both classes present
             log["val/unc_auroc"] = self.val_auroc.compute()
@@ -250,25 +230,4 @@ class InsConvLitModule(LightningModule):
 
     # ------------------------------------------------------------------ optimisation
     def configure_optimizers(self) -> Any:
-        spec = dict(self.hparams.optimizer or DEFAULT_OPTIMIZER)
-        wd = float(spec.pop("weight_decay", 0.0))
-        decay = [p for p in self.parameters() if p.requires_grad and p.dim() > 1]
-        no_decay = [p for p in self.parameters() if p.requires_grad and p.dim() <= 1]
-        groups = [{"params": decay, "weight_decay": wd}, {"params": no_decay, "weight_decay": 0.0}]
-        opt = instantiate(spec, params=groups, _convert_="all")
-        sched = self.hparams.scheduler
-        if not sched:
-            return opt
-        sched = dict(sched)
-        interval = sched.pop("interval", "step")
-        if interval not in ("step", "epoch"):
-            raise ValueError(f"scheduler: field 'interval' must be step|epoch, got {interval!r}")
-        total = int(self.trainer.estimated_stepping_batches) if interval == "step" else int(self.trainer.max_epochs)
-        scheduler = instantiate(sched, optimizer=opt, total_steps=max(1, total), _convert_="all")
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": scheduler, "interval": interval}}
-
-
-def _finite(x: Tensor) -> float:
-    """NaN (no labelled voxel) becomes 0 so monitors and loggers always see a number."""
-    v = float(x)
-    return 0.0 if math.isnan(v) else v
+        return configure_optimizers(self, self.hparams.optimizer, self.hparams.scheduler)

@@ -23,7 +23,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from insconv.data.labels import SCANNET20_CLASSES, THING_CLASSES
-from insconv.data.train.groups import CachedSource, GroupBuilder, Member
+from insconv.data.train.groups import GroupBuilder, Member
 from insconv.json_io import write_json
 from insconv.lit.checkpoint import read_network
 from insconv.losses import InsConvLoss, uncertainty_targets
@@ -173,7 +173,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     threshold = float((hp.get("loss") or {}).get("uncertainty_threshold", InsConvLoss().uncertainty_threshold))
     evals: dict[float, LevelEvaluator] = {}
     for i, name in enumerate(names):
-        src = CachedSource(dm.cache_dir, name)
+        src = dm.source(name)
         group = builder.build(src, np.random.default_rng([int(dm.seed), i]), levels=levels,
                               augment=False, crop=False)  # fmt: skip
         complete = predict_member(net, group.complete, device)

@@ -1,11 +1,13 @@
-"""LightningDataModule of training groups for the synthetic set, ScanNet or SceneNN.
+"""LightningDataModules: training groups for the synthetic set, ScanNet or SceneNN
+(:class:`InsConvDataModule`), and labelled RGB frames for the 2D network (:class:`FrameDataModule`).
 
-All three are read from the preprocessed scene cache (:mod:`insconv.data.cache`): one folder
-per scene with the mesh-vertex arrays and the reconstructed partial scenes per completeness
-level. ``prepare_data`` builds what is missing -- the embedded synthetic set
+Groups of all three data sets are read from the preprocessed scene cache
+(:mod:`insconv.data.cache`): one folder per scene with the mesh-vertex arrays and the
+reconstructed partial scenes per completeness level; frames from the scan folders themselves.
+``prepare_data`` builds what is missing -- the embedded synthetic set
 (``insconv.data.synth.build.ensure_default_dataset``) or the cache of a raw ScanNet / SceneNN
 root -- on one process. Splits are per scene: ``scannetv2_<split>.txt`` files when present,
-else a deterministic hash split of the cached scene names (``val_fraction``).
+else a deterministic hash split of the scene names (``val_fraction``).
 
 The only module of ``insconv.data`` that imports Lightning.
 """
@@ -16,6 +18,7 @@ import warnings
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from lightning.pytorch import LightningDataModule
@@ -23,11 +26,13 @@ from torch.utils.data import DataLoader
 
 from insconv.data.cache import CacheParams, SceneCache
 from insconv.data.datasets import scenenn
+from insconv.data.datasets.scannet import ScanNetDataset
 from insconv.data.datasets.scannet_prepare import preprocess_scannet
 from insconv.data.labels import NUM_CLASSES
 from insconv.data.synth.build import DEFAULT_CONFIG, SyntheticConfig, ensure_default_dataset
 from insconv.data.train.collate import collate_groups
 from insconv.data.train.dataset import GroupDataset, GroupSampler
+from insconv.data.train.frames import FrameAugment, FrameDataset, collate_frames
 from insconv.data.train.groups import CachedSource, CompletenessSampler, GroupBuilder
 from insconv.data.train.transforms import AugmentConfig
 
@@ -53,6 +58,41 @@ def hash_split(names: Sequence[str], val_fraction: float) -> tuple[list[str], li
         val = [min(names, key=lambda n: zlib.crc32(n.encode()))]
     train = [n for n in names if n not in set(val)]
     return train, val
+
+
+def resolve_splits(available: Sequence[str], split_dir: Path, train_split: str, val_split: str,
+                   val_fraction: float, max_scenes: int | None, where: str) -> tuple[list[str], list[str]]:  # fmt: skip
+    """(train, val) names among ``available``: from ``split_dir/scannetv2_<split>.txt`` when both
+    files exist (names not available are skipped with a warning naming ``where``), else
+    :func:`hash_split`; at most ``max_scenes`` each; ValueError when train is empty."""
+    files = [split_dir / f"scannetv2_{s}.txt" for s in (train_split, val_split)]
+    if all(f.is_file() for f in files):
+        have = set(available)
+        out = []
+        for f in files:
+            names = read_split(f)
+            missing = [n for n in names if n not in have]
+            if missing:
+                warnings.warn(f"{f}: {len(missing)} scenes not in {where}, skipped (e.g. {missing[:3]})",
+                              stacklevel=3)  # fmt: skip
+            out.append([n for n in names if n in have])
+        train, val = out
+    else:
+        train, val = hash_split(list(available), val_fraction)
+    if set(train) & set(val):
+        raise ValueError(f"splits {train_split!r} and {val_split!r} share scenes")
+    if max_scenes is not None:
+        train, val = train[:max_scenes], val[:max_scenes]
+    if not train:
+        raise ValueError(f"{where}: split {train_split!r} has no scene")
+    return train, val
+
+
+def build_synthetic(root: Path, synthetic: dict | None, workers: int) -> None:
+    """Build the synthetic set at ``root`` when absent (``synthetic``: SyntheticConfig fields,
+    None: the embedded default)."""
+    cfg = DEFAULT_CONFIG if synthetic is None else SyntheticConfig(**synthetic)
+    ensure_default_dataset(root, cfg, workers=workers)
 
 
 def _tuples(d: dict) -> dict:
@@ -82,6 +122,9 @@ class InsConvDataModule(LightningDataModule):
         max_scenes: use at most this many scenes per split (quick runs).
         synthetic: ``SyntheticConfig`` fields of the synthetic set to build (None: the
             embedded default, 24 train / 6 val rooms at 5 cm); build_workers: its processes.
+        image2d: the 2D network's image features for the ``image2d`` input (an object with
+            ``tag`` and ``ensure(cache_dir, names, scan_dir)``, built from ``data.image2d`` by
+            :func:`insconv.lit.checkpoint.image_features`); prepare_data computes missing ones.
     """
 
     def __init__(
@@ -112,10 +155,19 @@ class InsConvDataModule(LightningDataModule):
         max_scenes: int | None = None,
         synthetic: dict | None = None,
         build_workers: int = 2,
+        image2d: Any = None,
     ) -> None:
         super().__init__()
         if dataset not in DATASETS:
             raise ValueError(f"dataset: must be one of {DATASETS}, got {dataset!r}")
+        if ("image2d" in features) != (image2d is not None):
+            raise ValueError("data.features lists 'image2d' but data.image2d (the 2D network) is not set"
+                             if image2d is None else  # fmt: skip
+                             "data.image2d is set but data.features does not list 'image2d'")
+        if image2d is not None and dataset == "scenenn":
+            raise ValueError("data.image2d: image features are computed from ScanNet-layout scans (synthetic | "
+                             "scannet), not SceneNN")  # fmt: skip
+        self.image2d = image2d
         if batch_size < 1 or val_batch_size < 1:
             raise ValueError("batch_size / val_batch_size: must be >= 1")
         self.dataset = dataset
@@ -166,11 +218,14 @@ class InsConvDataModule(LightningDataModule):
     def prepare_data(self) -> None:
         """Build the synthetic set / the cache of a raw root when missing (one process)."""
         if self.dataset == "synthetic":
-            cfg = DEFAULT_CONFIG if self.synthetic is None else SyntheticConfig(**self.synthetic)
-            ensure_default_dataset(self.root, cfg, workers=self.build_workers)
-            return
-        if self._cached_names():
-            return
+            build_synthetic(self.root, self.synthetic, self.build_workers)
+        elif not self._cached_names():
+            self._preprocess()
+        if self.image2d is not None:
+            scans = ScanNetDataset(self.raw_root or self.root)
+            self.image2d.ensure(self.cache_dir, [n for split in self.split_names() for n in split], scans.scan_dir)
+
+    def _preprocess(self) -> None:
         if self.raw_root is None:
             raise ValueError(
                 f"{self.cache_dir}: no cached {self.dataset} scenes; set data.raw_root to the raw "
@@ -189,36 +244,20 @@ class InsConvDataModule(LightningDataModule):
         cached = self._cached_names()
         if not cached:
             raise ValueError(f"{self.cache_dir}: no cached scenes (run prepare_data / the data CLI first)")
-        files = [self.split_dir / f"scannetv2_{s}.txt" for s in (self.train_split, self.val_split)]
-        if all(f.is_file() for f in files):
-            have = set(cached)
-            out = []
-            for f in files:
-                names = read_split(f)
-                missing = [n for n in names if n not in have]
-                if missing:
-                    warnings.warn(f"{f}: {len(missing)} scenes not in the cache {self.cache_dir}, skipped "
-                                  f"(e.g. {missing[:3]})", stacklevel=2)  # fmt: skip
-                out.append([n for n in names if n in have])
-            train, val = out
-        else:
-            train, val = hash_split(cached, self.val_fraction)
-        if set(train) & set(val):
-            raise ValueError(f"splits {self.train_split!r} and {self.val_split!r} share scenes")
-        if self.max_scenes is not None:
-            train, val = train[: self.max_scenes], val[: self.max_scenes]
-        if not train:
-            raise ValueError(f"{self.cache_dir}: split {self.train_split!r} has no cached scene")
-        return train, val
+        return resolve_splits(cached, self.split_dir, self.train_split, self.val_split, self.val_fraction,
+                              self.max_scenes, f"the cache {self.cache_dir}")  # fmt: skip
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
             return
         train, val = self.split_names()
-        root = self.cache_dir
-        self.train_set = GroupDataset([CachedSource(root, n) for n in train], self.builder, train=True, seed=self.seed)
-        self.val_set = GroupDataset([CachedSource(root, n) for n in val], self.val_builder, train=False,
+        self.train_set = GroupDataset([self.source(n) for n in train], self.builder, train=True, seed=self.seed)
+        self.val_set = GroupDataset([self.source(n) for n in val], self.val_builder, train=False,
                                     seed=self.seed, levels=self.val_levels)  # fmt: skip
+
+    def source(self, name: str) -> CachedSource:
+        """The cached scene ``name`` with the inputs this module trains on."""
+        return CachedSource(self.cache_dir, name, None if self.image2d is None else self.image2d.tag)
 
     def class_counts(self, num_classes: int = NUM_CLASSES) -> list[int]:
         """Labelled voxels per class ``[num_classes]`` over the training split's complete scenes."""
@@ -266,3 +305,106 @@ class InsConvDataModule(LightningDataModule):
         if len(self.val_set) == 0:
             return []
         return self._loader(self.val_set, self.val_batch_size, shuffle=False, pad=False)
+
+
+class FrameDataModule(LightningDataModule):
+    """Labelled RGB frames of a ScanNet-layout root (the synthetic set or real ScanNet's exported
+    frames) for the 2D network: every ``frame_step``-th frame of the training scenes, augmented
+    crops; every ``val_frame_step``-th frame of the validation scenes, whole.
+
+    Args:
+        dataset: synthetic | scannet. root: the data set root (``scans/<scene>/`` with ``color/``,
+            ``depth/``, ``pose/``, ``intrinsic/``, ``label-filt/``); the synthetic set is built here
+            when absent. split_dir, train_split, val_split, val_fraction, max_scenes: as for
+            :class:`InsConvDataModule`. augment: :class:`FrameAugment` fields (``enabled: false``:
+            none). batch_size: frames per step; val_batch_size, num_workers, pin_memory,
+            persistent_workers: DataLoader settings. seed: data randomness. synthetic,
+            build_workers: the synthetic set to build.
+    """
+
+    in_channels = 3
+
+    def __init__(
+        self,
+        dataset: str = "synthetic",
+        root: str = "data/synthetic",
+        split_dir: str | None = None,
+        train_split: str = "train",
+        val_split: str = "val",
+        val_fraction: float = 0.2,
+        frame_step: int = 1,
+        val_frame_step: int = 10,
+        augment: dict | None = None,
+        batch_size: int = 8,
+        val_batch_size: int = 8,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        persistent_workers: bool = False,
+        seed: int = 0,
+        max_scenes: int | None = None,
+        synthetic: dict | None = None,
+        build_workers: int = 2,
+    ) -> None:
+        super().__init__()
+        if dataset not in ("synthetic", "scannet"):
+            raise ValueError(f"dataset: frames are read from synthetic | scannet roots, got {dataset!r}")
+        if batch_size < 1 or val_batch_size < 1:
+            raise ValueError("batch_size / val_batch_size: must be >= 1")
+        self.dataset, self.root = dataset, Path(root)
+        self.split_dir = Path(split_dir) if split_dir else self.root
+        self.train_split, self.val_split, self.val_fraction = train_split, val_split, float(val_fraction)
+        self.frame_step, self.val_frame_step = int(frame_step), int(val_frame_step)
+        self.augment = FrameAugment.from_dict(augment)
+        self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size)
+        self.num_workers, self.pin_memory = int(num_workers), bool(pin_memory)
+        self.persistent_workers = bool(persistent_workers) and self.num_workers > 0
+        self.seed, self.max_scenes = int(seed), max_scenes
+        self.synthetic = None if synthetic is None else _tuples(dict(synthetic))
+        self.build_workers = int(build_workers)
+        self.train_set: FrameDataset | None = None
+        self.val_set: FrameDataset | None = None
+
+    def prepare_data(self) -> None:
+        if self.dataset == "synthetic":
+            build_synthetic(self.root, self.synthetic, self.build_workers)
+
+    def split_names(self) -> tuple[list[str], list[str]]:
+        """(train, val) scene names with a scan folder under ``root``."""
+        scans = ScanNetDataset(self.root) if self.root.is_dir() else None
+        if scans is None or not scans.names:
+            raise ValueError(f"{self.root / 'scans'}: no scan folders")
+        return resolve_splits(scans.names, self.split_dir, self.train_split, self.val_split, self.val_fraction,
+                              self.max_scenes, f"{self.root / 'scans'}")  # fmt: skip
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        scans = ScanNetDataset(self.root)
+        train, val = self.split_names()
+        self.train_set = FrameDataset([scans.frames(n) for n in train], self.frame_step, train=True, seed=self.seed,
+                                      augment=self.augment)  # fmt: skip
+        self.val_set = FrameDataset([scans.frames(n) for n in val], self.val_frame_step, train=False, seed=self.seed)
+
+    def class_counts(self, num_classes: int = NUM_CLASSES) -> list[int]:
+        """Labelled pixels per class over every 10th training frame."""
+        if self.train_set is None:
+            self.setup("fit")
+        return self.train_set.class_counts(num_classes)
+
+    def _loader(self, ds: FrameDataset, batch_size: int, shuffle: bool, pad: bool) -> DataLoader:
+        t = getattr(self, "trainer", None)
+        world, rank = (1, 0) if t is None else (int(t.world_size), int(t.global_rank))
+        sampler = GroupSampler(len(ds), shuffle=shuffle, seed=self.seed, num_replicas=world, rank=rank, pad=pad)
+        return DataLoader(ds, batch_size=batch_size, sampler=sampler, collate_fn=collate_frames,
+                          num_workers=self.num_workers, pin_memory=self.pin_memory,
+                          persistent_workers=self.persistent_workers, drop_last=shuffle)  # fmt: skip
+
+    def train_dataloader(self) -> DataLoader:
+        if self.train_set is None:
+            self.setup("fit")
+        return self._loader(self.train_set, self.batch_size, shuffle=True, pad=True)
+
+    def val_dataloader(self) -> DataLoader:
+        if self.val_set is None:
+            self.setup("validate")
+        return self._loader(self.val_set, self.val_batch_size, shuffle=False, pad=False) if len(self.val_set) else []

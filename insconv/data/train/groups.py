@@ -28,12 +28,12 @@ import torch
 
 from insconv.data.cache import SceneCache
 from insconv.data.labels import IGNORE_INDEX
-from insconv.data.scene import Scene
+from insconv.data.scene import IMAGE2D_CHANNELS, Scene
 from insconv.data.train.transforms import AugmentConfig, GroupTransform, sample_transform
 from insconv.sparse.coords import pack_keys
 from insconv.sparse.voxelize import voxel_majority
 
-FEATURE_CHANNELS = {"color": 3, "normal": 3, "tsdf": 1}
+FEATURE_CHANNELS = {"color": 3, "normal": 3, "tsdf": 1, "image2d": IMAGE2D_CHANNELS}
 
 
 def feature_channels(features: Sequence[str]) -> int:
@@ -177,19 +177,21 @@ class CachedSource:
 
     The complete member is the full-trajectory reconstruction (level 1.0) when the scene has
     reconstructions, else the mesh-vertex scene; partial members are the stored levels < 1.
+    ``image2d``: tag of the 2D network whose image features the members carry (None: none).
     """
 
-    def __init__(self, root: str | Path, name: str) -> None:
+    def __init__(self, root: str | Path, name: str, image2d: str | None = None) -> None:
         self.root = str(root)
         self.name = name
-        self._cache = SceneCache(root)
+        self.image2d = image2d
+        self._cache = SceneCache(root, image2d)
         self._levels: list[float] | None = None
 
     def __getstate__(self) -> dict:  # keep pickles (worker processes, ddp_spawn) small
-        return {"root": self.root, "name": self.name}
+        return {"root": self.root, "name": self.name, "image2d": self.image2d}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["root"], state["name"])
+        self.__init__(state["root"], state["name"], state.get("image2d"))
 
     def _all_levels(self) -> list[float]:
         if self._levels is None:
@@ -270,7 +272,8 @@ def color_feature(colors: np.ndarray) -> np.ndarray:
 
 
 def scene_features(scene: Scene, features: Sequence[str], transform: GroupTransform) -> np.ndarray:
-    """Input features float32 [N, C]: colour in [-1, 1] (jittered), normals (rotated), tsdf."""
+    """Input features float32 [N, C]: colour in [-1, 1] (jittered), normals (rotated), tsdf, image
+    features (as stored)."""
     cols = []
     for f in features:
         if f == "color":
@@ -283,6 +286,11 @@ def scene_features(scene: Scene, features: Sequence[str], transform: GroupTransf
             if scene.tsdf is None:
                 raise ValueError(f"scene {scene.name!r}: feature 'tsdf' requested but the scene has no tsdf")
             cols.append(scene.tsdf[:, None])
+        elif f == "image2d":
+            if scene.image2d is None:
+                raise ValueError(f"scene {scene.name!r}: feature 'image2d' requested but the scene has no image "
+                                 "features (set data.image2d to a 2D network)")  # fmt: skip
+            cols.append(scene.image2d)
         else:
             raise ValueError(f"features: unknown {f!r}; choose from {sorted(FEATURE_CHANNELS)}")
     return np.concatenate(cols, axis=1).astype(np.float32) if cols else np.zeros((len(scene), 0), np.float32)

@@ -227,7 +227,16 @@ def sample_transform(
         dims = np.maximum(np.ceil(span / gran).astype(int) + 1, 2)
         noise = _blur(rng.standard_normal((3, *dims)).astype(np.float32))
         fields.append(ElasticField(lo - center - gran, float(gran), float(mag), noise))
-    contrast = 1.0 + float(rng.uniform(-cfg.contrast, cfg.contrast))
-    shift = np.full(3, rng.uniform(-cfg.brightness, cfg.brightness) * 255.0)
-    shift = shift + rng.uniform(-cfg.color_gain, cfg.color_gain, size=3) * 255.0
+    contrast, shift = sample_color_jitter(cfg.brightness, cfg.contrast, cfg.color_gain, rng)
     return GroupTransform(center, rot, scale, offset, tuple(fields), contrast, shift)
+
+
+def sample_color_jitter(
+    brightness: float, contrast: float, color_gain: float, rng: np.random.Generator
+) -> tuple[float, np.ndarray]:
+    """(contrast factor, shift float [3] in 0..255 units) of :class:`GroupTransform`'s colour jitter:
+    contrast in ``1 +- contrast``, one brightness shift ``+- brightness * 255`` for all channels plus
+    ``+- color_gain * 255`` per channel."""
+    factor = 1.0 + float(rng.uniform(-contrast, contrast))
+    shift = np.full(3, rng.uniform(-brightness, brightness) * 255.0)
+    return factor, shift + rng.uniform(-color_gain, color_gain, size=3) * 255.0

@@ -1,0 +1,131 @@
+"""Image features of reconstructed scenes: the 2D network's class probabilities of every frame,
+back-projected onto the voxels and aggregated over the frames of each completeness prefix, so a
+partial scene carries what an online system would have seen at that point of the trajectory.
+
+Written into the scene cache beside each level's voxels (:func:`insconv.data.cache.write_image_features`,
+``Scene.image2d``), keyed by a tag of the 2D checkpoint so features of two networks never mix.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from insconv.data.cache import CacheParams, SceneCache, level_tag, write_image_features
+from insconv.data.datasets.scannet import scan_frames
+from insconv.data.scene import IMAGE2D_CHANNELS, FrameSequence, SkippedFrameWarning, frame_label
+from insconv.image.network import ImageSegNet
+from insconv.image.projection import ViewAggregate, backproject_pixels
+
+
+class ImageFeatures:
+    """Computes and caches the image features of a 2D network.
+
+    Args:
+        net: the trained 2D network (its ``num_classes`` must give ``IMAGE2D_CHANNELS``).
+        checkpoint_tag: short name of its checkpoint.
+        frame_step: use every k-th frame of the reconstruction's frames.
+
+    ``tag`` (the cache file key) is the checkpoint tag, plus ``_step<k>`` for ``frame_step`` k > 1.
+        batch_size: frames per forward pass. device: where the network runs.
+    """
+
+    def __init__(self, net: ImageSegNet, checkpoint_tag: str, frame_step: int = 1, batch_size: int = 8,
+                 device: str = "cpu") -> None:  # fmt: skip
+        if 2 * net.num_classes + 1 != IMAGE2D_CHANNELS:
+            raise ValueError(f"2D network {checkpoint_tag}: {net.num_classes} classes, but the 3D input needs "
+                             f"{(IMAGE2D_CHANNELS - 1) // 2} (data.image2d)")  # fmt: skip
+        if frame_step < 1 or batch_size < 1:
+            raise ValueError("image2d: frame_step and batch_size must be >= 1")
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
+        self.frame_step, self.batch_size = int(frame_step), int(batch_size)
+        self.tag = str(checkpoint_tag) + (f"_step{self.frame_step}" if self.frame_step > 1 else "")
+
+    @torch.no_grad()
+    def probabilities(self, colors: list[np.ndarray]) -> torch.Tensor:
+        """float32 [B, num_classes, H, W] class probabilities of uint8 [H, W, 3] frames of one size."""
+        x = torch.from_numpy(np.stack(colors)).to(self.device).permute(0, 3, 1, 2).float() / 255.0
+        return torch.softmax(self.net(x), 1)
+
+    def scene_levels(self, sequence: FrameSequence, prefix: dict[float, int], grids: dict[float, np.ndarray],
+                     voxel_size: float, depth_min: float, depth_max: float) -> dict[float, np.ndarray]:  # fmt: skip
+        """Image features float16 [M, IMAGE2D_CHANNELS] of each level's voxels ``grids[level]``
+        (int [M, 3]), aggregated over every ``frame_step``-th of the first ``prefix[level]`` frames.
+
+        A frame that cannot be read is skipped with a :class:`SkippedFrameWarning` naming it.
+        """
+        agg = ViewAggregate(self.net.num_classes, self.device)
+        at: dict[int, list[float]] = {}
+        for lv, n in prefix.items():
+            at.setdefault(int(n), []).append(lv)
+        out: dict[float, np.ndarray] = {}
+        frames = [i for i in range(0, len(sequence), self.frame_step)]
+        pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # colour, depth, pose
+
+        def flush() -> None:
+            if not pending:
+                return
+            probs = self.probabilities([c for c, _, _ in pending])
+            for (_, depth, pose), p in zip(pending, probs):
+                pix, grid = backproject_pixels(torch.from_numpy(depth).to(self.device), sequence.intrinsic, pose,
+                                               voxel_size, depth_min, depth_max)  # fmt: skip
+                if pix.numel():
+                    agg.add(grid, p.reshape(p.shape[0], -1)[:, pix].T)
+            pending.clear()
+
+        def query(upto: int) -> None:  # levels whose prefix ends before frame ``upto``
+            for n in sorted(k for k in at if k <= upto):
+                for lv in at.pop(n):
+                    g = torch.from_numpy(np.ascontiguousarray(grids[lv], dtype=np.int32)).to(self.device)
+                    out[lv] = agg.query(g).cpu().numpy().astype(np.float16)
+
+        for i in frames:
+            if any(n <= i for n in at):  # a prefix ends before this frame: aggregate what came before
+                flush()
+                query(i)
+            try:
+                pose, fr = sequence.pose(i), sequence.frame(i)
+            except (ValueError, OSError) as e:
+                warnings.warn(f"skipping {frame_label(sequence.name, i, sequence.frame_id(i))}: {e}",
+                              SkippedFrameWarning, stacklevel=2)  # fmt: skip
+                continue
+            pending.append((fr.color, fr.depth, pose))
+            if len(pending) == self.batch_size:
+                flush()
+        flush()
+        query(len(sequence))
+        missing = sorted(set(grids) - set(out))
+        if missing:
+            raise ValueError(f"sequence {sequence.name!r}: no prefix length for levels {missing}")
+        return out
+
+    def ensure(self, cache_root: str | Path, names: Iterable[str], scan_dir: Callable[[str], Path],
+               progress: bool = True) -> int:  # fmt: skip
+        """Compute the missing image features of cached scenes ``names`` from their frames
+        (``scan_dir(name)``: the scan folder, ScanNet layout or ``.sens``). Returns how many scenes
+        were computed."""
+        cache = SceneCache(cache_root)
+        todo = [n for n in names if not cache.has_image_features(n, self.tag)]
+        it = tqdm(todo, desc=f"image features ({self.tag})", unit="scene") if progress and todo else todo
+        for name in it:
+            meta = cache.meta(name)
+            params = CacheParams(**meta["params"])
+            d = scan_dir(name)
+            seq = scan_frames(d, frame_step=params.frame_step, max_frames=params.max_frames)
+            if seq is None:
+                raise ValueError(f"{d}: no frames for the image features of scene {name!r} (data.image2d needs "
+                                 "the scans' RGB-D frames)")  # fmt: skip
+            levels = cache.levels(name)
+            prefix = {lv: int(meta["stats"]["prefix"][level_tag(lv)]) for lv in levels}
+            grids = {lv: cache.partial(name, lv).grid for lv in levels}
+            rc = params.recon_config()
+            feats = self.scene_levels(seq, prefix, grids, params.voxel_size, rc.depth_min, rc.depth_max)
+            for lv, f in feats.items():
+                write_image_features(Path(cache_root) / name, lv, self.tag, f)
+        return len(todo)
