@@ -128,3 +128,17 @@ def test_image2d_baseline_runs(tmp_path):
     assert "| train | 1 |" in res.stdout and "| val | 1 |" in res.stdout and "| 1.000 |" in res.stdout, res.stdout
     val = json.loads(out.read_text())["splits"]["val"]
     assert val["pixels"]["frames"] == 2 and 0.8 < val["levels"]["1.000"]["hit"] <= 1.0
+
+
+def test_image2d_new_pixels_runs(tmp_path):
+    """New-pixel 2D inference against the dense run on a tiny scan: exact, one table."""
+    from data.roomkit import write_tiny_scan
+
+    _, _, scan = write_tiny_scan(tmp_path, "scene0000_00", n=4)
+    res = subprocess.run([sys.executable, str(BENCH / "image2d_new_pixels.py"), "--scan", str(scan), "--frames", "4",
+                          "--voxel-size", "0.1"], capture_output=True, text=True, timeout=300,
+                         cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "| median |" in res.stdout and "new-pixel / dense" in res.stdout, res.stdout
+    dev = float(res.stdout.split("| median |")[1].split("|")[5])  # the max abs deviation column
+    assert dev < 1e-4

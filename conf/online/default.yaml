@@ -17,8 +17,11 @@ pipeline:
   force_majority: true         # majority label within each instance
   drift_every: 0               # error vs a full forward every k frames (0: only around refreshes)
   drift_around_refresh: true
+  image2d_threshold: 0.05      # image2d input: mean class-probability change that makes a voxel 'changed'
 
-features: [color]              # network input features, as in training (color, tsdf)
+features: [color]              # network input features, as in training (color, tsdf, image2d)
+image2d: null                  # the 2D network of the image2d input, as in training (data.image2d):
+                               # {_target_: insconv.lit.checkpoint.image_features, checkpoint: <2D ckpt>}
 
 reconstruction:
   _target_: insconv.data.recon.tsdf.ReconstructionConfig

@@ -95,13 +95,12 @@ class ViewAggregate:
         """Channels of :meth:`query`: mean (C), max (C), log(1 + pixels) (1)."""
         return 2 * self.channels + 1
 
-    def add(self, grid: Tensor, values: Tensor, weights: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def add(self, grid: Tensor, values: Tensor, weights: Tensor | None = None) -> Tensor:
         """Add one view's hits.
 
         Args:
             grid: int [P, 3] hit voxel per pixel; values: float [P, C]; weights: float [P] (> 0), default 1.
-        Returns: (grid int32 [U, 3] of the voxels the view touched, sorted by key; the largest
-            change of their mean, float32 [U], inf for voxels seen for the first time).
+        Returns: grid int32 [U, 3] of the voxels the view touched, sorted by key.
         """
         if grid.dim() != 2 or grid.shape[1] != 3:
             raise ValueError(f"ViewAggregate.add: grid must be [P, 3], got {tuple(grid.shape)}")
@@ -128,17 +127,14 @@ class ViewAggregate:
             n = self._index.n
             for b in (self._sum, self._max, self._weight, self._pixels):
                 b.resize(n)
-        before = self._mean(rows)
         s, mx, w = self._sum.data, self._max.data, self._weight.data
         s[rows] += vsum
         mx[rows] = torch.maximum(mx[rows], vmax)
         w[rows] += wsum
         self._pixels.data[rows] += npix
-        change = (self._mean(rows) - before).abs().amax(1).to(torch.float32)
-        change[new] = float("inf")
-        grid_u = grid[torch.zeros(u, dtype=torch.int64, device=self.device).scatter_(
-            0, inverse, torch.arange(grid.shape[0], device=self.device))]  # fmt: skip
-        return grid_u.to(torch.int32), change
+        first = torch.zeros(u, dtype=torch.int64, device=self.device).scatter_(
+            0, inverse, torch.arange(grid.shape[0], device=self.device))  # a pixel of each touched voxel
+        return grid[first].to(torch.int32)
 
     def _mean(self, rows: Tensor) -> Tensor:
         w = self._weight.data[rows]

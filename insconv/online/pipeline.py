@@ -5,6 +5,9 @@ One :meth:`OnlinePipeline.process` call per RGB-D frame:
 1. ``tsdf``: integrate the frame into the TSDF (:class:`insconv.data.recon.tsdf.TSDFReconstructor`)
    and apply its change set (new voxels + voxels whose features changed beyond the
    reconstruction's thresholds) to the :class:`~insconv.online.voxels.VoxelScene`.
+   ``image2d`` (with the ``image2d`` input): the frame's 2D class probabilities join every
+   voxel's multi-view aggregate; voxels whose aggregate moved more than ``image2d_threshold``
+   since it was last set enter the change set, as a colour change does.
 2. ``selection``: choose the network input (the method's :class:`~insconv.online.methods.InputSelection`).
 3. ``network``: run it; outputs cover the *updated* voxels.
 4. ``clustering``: cluster the updated voxels into current instances (embeddings + spatial
@@ -40,6 +43,8 @@ from insconv.data.recon.tsdf import (
     check_frame_input,
 )
 from insconv.data.train.groups import change_set_channels
+from insconv.image.projection import ViewAggregate, backproject_pixels
+from insconv.image.scene_features import ImageFeatures
 from insconv.incremental.growth import GrowBuffer
 from insconv.metrics.approx_error import approx_error
 from insconv.models import SegmentationOutput
@@ -50,8 +55,9 @@ from insconv.online.selection import DEFAULT_THETA
 from insconv.online.semantic_fusion import SemanticFusion
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
 from insconv.online.voxels import VoxelScene, row_buffer
+from insconv.sparse.coords import pack_keys
 
-STAGES = ("tsdf", "selection", "network", "refresh", "clustering", "fusion", "semantic")
+STAGES = ("tsdf", "image2d", "selection", "network", "refresh", "clustering", "fusion", "semantic")
 JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
 """Stages of a frame's joint (semantic + instance) time: all but the TSDF."""
 
@@ -77,6 +83,8 @@ class PipelineConfig:
     (0 = never). use_refresh_outputs: whether a refresh's full outputs replace the frame's
     outputs. block_size: edge of the ``blocks`` method's blocks in voxels. force_majority:
     instance-majority semantic labels.
+    image2d_threshold: with the ``image2d`` input, the largest change of a voxel's mean class
+    probability (since its image features were last set) that does not make it a changed voxel.
     drift_every: measure the error against a full forward every k processed frames
     (0 = only around refreshes). drift_around_refresh: measure just before and just after
     each refresh. keep_features: keep each voxel's latest last-layer features / logits
@@ -95,6 +103,7 @@ class PipelineConfig:
     use_refresh_outputs: bool = False
     block_size: int = 16
     force_majority: bool = True
+    image2d_threshold: float = 0.05
     drift_every: int = 0
     drift_around_refresh: bool = True
     keep_features: bool = False
@@ -203,6 +212,8 @@ class OnlinePipeline:
         reference: plain network with the same weights for drift measurement (defaults to
             ``network`` for plain methods, ``network.reference`` for incremental ones).
         feature_names: network input features (see :mod:`insconv.online.voxels`).
+        image2d: the 2D network's image features (:class:`insconv.image.scene_features.ImageFeatures`),
+            required by and only with the ``image2d`` input.
     """
 
     def __init__(
@@ -216,8 +227,13 @@ class OnlinePipeline:
         semantic_fusion: SemanticFusion | None = None,
         reference: PlainNetwork | None = None,
         feature_names: tuple[str, ...] = ("color",),
+        image2d: ImageFeatures | None = None,
     ) -> None:
         self.config = config
+        if ("image2d" in feature_names) != (image2d is not None):
+            raise ValueError("the 'image2d' input needs the 2D network (image2d) and the 2D network the input"
+                             f" (features {list(feature_names)})")  # fmt: skip
+        self.image2d = image2d
         if config.incremental != bool(getattr(network, "incremental", False)):
             want = "an IncrementalNetwork" if config.incremental else "a PlainNetwork"
             raise ValueError(f"method {config.method!r} needs {want}, got {type(network).__name__}")
@@ -255,6 +271,7 @@ class OnlinePipeline:
         """Start a new sequence."""
         self._recon: TSDFReconstructor | None = None  # made by the first frame (replays need none)
         self.scene = VoxelScene(self.recon_config.voxel_size, self.feature_names)
+        self._views = None if self.image2d is None else ViewAggregate(self.image2d.net.num_classes, self.image2d.device)
         self.instance_fusion.reset()
         self.semantic_fusion.reset()
         self._unc = row_buffer((), torch.float32, fill=float("nan"))
@@ -317,19 +334,57 @@ class OnlinePipeline:
         timer = _Timer(self.device)
         with timer("tsdf"):
             cs = self.recon.integrate(depth, color, intrinsic, pose, where=where)
-        return self.process_changes(cs, intrinsic, pose, depth.shape[:2], index, timer)
+        touched = None
+        if self.image2d is not None:
+            with timer("image2d"):
+                touched = self._add_view(color, depth, intrinsic, pose)
+        return self.process_changes(cs, intrinsic, pose, depth.shape[:2], index, timer, touched)
+
+    def _add_view(self, color: np.ndarray, depth: np.ndarray, intrinsic: np.ndarray, pose: np.ndarray) -> Tensor:
+        """Add the frame's class probabilities to the voxels' aggregates; the voxels it touched, int32 [U, 3]."""
+        probs = self.image2d.probabilities([np.ascontiguousarray(color)])[0]
+        rc = self.recon_config
+        pix, grid = backproject_pixels(torch.from_numpy(np.asarray(depth, np.float32)).to(self.image2d.device),
+                                       intrinsic, pose, rc.voxel_size, rc.depth_min, rc.depth_max)  # fmt: skip
+        return self._views.add(grid, probs.reshape(probs.shape[0], -1)[:, pix].T).cpu()
+
+    def _image_changes(self, rows: Tensor, touched: Tensor) -> Tensor:
+        """Set the image features of the change set's ``rows`` and of the scene's voxels among
+        ``touched`` whose aggregate moved beyond ``image2d_threshold``; the change set's rows
+        followed by those other changed rows."""
+        seen = self.scene.rows_of(pack_keys(torch.nn.functional.pad(touched.to(torch.int64), (1, 0))))
+        extra = seen[seen >= 0]
+        candidates = torch.unique(torch.cat([rows, extra]))
+        if candidates.numel() == 0:
+            return rows
+        grid = torch.from_numpy(self.scene.grid[candidates.numpy()])
+        current = self._views.query(grid.to(self._views.device)).cpu()
+        c = self._views.channels
+        moved = (current[:, :c] - torch.from_numpy(self.scene.image2d[candidates.numpy(), :c])).abs().amax(1)
+        in_rows = torch.zeros(len(self.scene), dtype=torch.bool)
+        in_rows[rows] = True
+        update = in_rows[candidates] | (moved > self.config.image2d_threshold)
+        self.scene.set_image2d(candidates[update], current[update])
+        return torch.cat([rows, candidates[update & ~in_rows[candidates]]])
 
     def process_changes(self, cs: ChangeSet, intrinsic: np.ndarray, pose: np.ndarray, image_hw: tuple[int, int],
-                        index: int, timer: _Timer | None = None) -> FrameRecord:  # fmt: skip
+                        index: int, timer: _Timer | None = None,
+                        touched: Tensor | None = None) -> FrameRecord:  # fmt: skip
         """The stages after the TSDF integration for a frame whose change set ``cs`` is given
         (from :meth:`process`, or recorded: :mod:`insconv.online.replay`); ``image_hw`` =
-        (height, width) pixels of the frame. Applying ``cs`` to the voxel scene counts as ``tsdf``."""
+        (height, width) pixels of the frame; ``touched``: the voxels the frame's pixels hit (the
+        ``image2d`` input; :meth:`process` adds the view). Applying ``cs`` to the voxel scene counts as ``tsdf``."""
         cfg = self.config
+        if self.image2d is not None and touched is None:
+            raise ValueError("the 'image2d' input needs each frame's image: run process(), not a replay of change sets")
         rec = FrameRecord(index)
         timer = timer or _Timer(self.device)
         with timer("tsdf"):
             rows, is_new = self.scene.apply(cs.grid, cs.colors, cs.tsdf, cs.semantic, cs.instance)
             self.selection.on_apply(cs.grid, is_new.numpy())
+        if touched is not None:
+            with timer("image2d"):
+                rows = self._image_changes(rows, touched)
         n = len(self.scene)
         rec.num_voxels, rec.num_changed, rec.num_new = n, int(rows.numel()), int(is_new.sum())
         if n == 0:

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from insconv.data.labels import IGNORE_INDEX
+from insconv.data.scene import IMAGE2D_CHANNELS
 from insconv.data.train.groups import change_set_channels, change_set_features
 from insconv.incremental.growth import GrowBuffer, KeyRows
 from insconv.sparse.coords import SPATIAL_BITS, pack_keys
@@ -38,7 +39,7 @@ class VoxelScene:
     def __init__(self, voxel_size: float, feature_names: Sequence[str] = ("color",)) -> None:
         if not float(voxel_size) > 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
-        change_set_channels(feature_names)  # refuses names a change set does not carry
+        change_set_channels(feature_names)  # refuses names an online scene does not carry
         self.voxel_size = float(voxel_size)
         self.feature_names = tuple(feature_names)
         self._grid = row_buffer((3,), torch.int32)
@@ -46,6 +47,7 @@ class VoxelScene:
         self._tsdf = row_buffer((), torch.float32)
         self._semantic = row_buffer((), torch.int64, fill=IGNORE_INDEX)
         self._instance = row_buffer((), torch.int64)
+        self._image2d = row_buffer((IMAGE2D_CHANNELS,), torch.float32) if "image2d" in self.feature_names else None
         self._index = KeyRows()
 
     def __len__(self) -> int:
@@ -89,7 +91,24 @@ class VoxelScene:
     def features(self, rows: Tensor | None = None) -> Tensor:
         """float32 ``[M, C]`` network input features of ``rows`` (default all)."""
         idx = slice(None) if rows is None else rows.numpy()
-        return change_set_features(self.feature_names, self.colors[idx], self._tsdf.data.numpy()[idx])
+        image2d = None if self._image2d is None else self.image2d[idx]
+        return change_set_features(self.feature_names, self.colors[idx], self._tsdf.data.numpy()[idx], image2d)
+
+    def _image_buffer(self) -> GrowBuffer:
+        if self._image2d is None:
+            raise ValueError("this scene has no image features (feature 'image2d' not among its inputs)")
+        self._image2d.resize(len(self))
+        return self._image2d
+
+    @property
+    def image2d(self) -> np.ndarray:
+        """float32 ``[N, IMAGE2D_CHANNELS]`` image features as last set (zeros before; only with the
+        ``image2d`` input)."""
+        return self._image_buffer().data.numpy()
+
+    def set_image2d(self, rows: Tensor, values: Tensor) -> None:
+        """Set the image features of ``rows`` int64 ``[M]`` to ``values`` float ``[M, IMAGE2D_CHANNELS]``."""
+        self._image_buffer().data[rows] = values.to(torch.float32)
 
     def rows_of(self, keys: Tensor) -> Tensor:
         """Row (int64 ``[M]``) of each voxel key, -1 where unknown."""
@@ -150,5 +169,5 @@ class VoxelScene:
 
     def nbytes(self) -> int:
         """Bytes held by the voxel arrays and the key table."""
-        arrays = (self._grid, self._colors, self._tsdf, self._semantic, self._instance)
-        return sum(a.nbytes for a in arrays) + self._index.nbytes
+        arrays = (self._grid, self._colors, self._tsdf, self._semantic, self._instance, self._image2d)
+        return sum(a.nbytes for a in arrays if a is not None) + self._index.nbytes

@@ -101,6 +101,7 @@ def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None 
     oc = cfg.online
     make_network = make_network or network_factory(cfg)
     pipe_kw = OmegaConf.to_container(oc.pipeline, resolve=True)
+    image2d = instantiate(oc.image2d) if oc.get("image2d") else None  # one 2D network for every pipeline
 
     def make(method: str, uncertainty: bool, fusion: Mapping[str, Any] | None = None,
              **overrides: Any) -> OnlinePipeline:
@@ -112,6 +113,7 @@ def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None 
             instance_fusion=instantiate(oc.instance_fusion, **(fusion or {})),
             semantic_fusion=instantiate(oc.semantic_fusion),
             feature_names=tuple(oc.features),
+            image2d=image2d,
         )
 
     return make

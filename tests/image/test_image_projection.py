@@ -47,13 +47,11 @@ def test_a_voxel_gets_the_mean_and_max_of_the_pixels_that_hit_it():
     a, b = [1, 2, 3], [4, 5, 6]
     grid1 = torch.tensor([a, a, b])
     vals1 = torch.tensor([[1.0, 0.0], [3.0, 4.0], [5.0, 5.0]])
-    touched, change = agg.add(grid1, vals1)
-    assert touched.tolist() == [a, b] and torch.isinf(change).all()
+    assert agg.add(grid1, vals1).tolist() == [a, b]  # the voxels touched, sorted
     grid2 = torch.tensor([a])
     vals2 = torch.tensor([[8.0, -1.0]])
-    touched, change = agg.add(grid2, vals2)
-    # voxel a: pixels (1, 0), (3, 4), (8, -1): mean (4, 1), max (8, 4); its mean moved from (2, 2)
-    assert touched.tolist() == [a] and math.isclose(float(change[0]), 2.0)
+    assert agg.add(grid2, vals2).tolist() == [a]
+    # voxel a: pixels (1, 0), (3, 4), (8, -1): mean (4, 1), max (8, 4)
     out = agg.query(torch.tensor([a, b, [0, 0, 0]]))
     assert out.shape == (3, agg.out_channels) == (3, 5)
     assert out[0].tolist() == pytest.approx([4.0, 1.0, 8.0, 4.0, math.log(4.0)])

@@ -196,6 +196,26 @@ def test_unlabelled_scans_give_predictions_without_metrics(tmp_path):
         run(_cfg(root, tmp_path / "labels", ["ins_np+unc"]))
 
 
+def test_the_image2d_input_runs_online_from_the_config(tmp_path):
+    """online.features [color, image2d] with online.image2d (a 2D checkpoint): every method runs,
+    the frames' 2D stage is timed, the scene's voxels carry image features."""
+    from insconv.image import ImageSegNet
+
+    root, out = tmp_path / "ds", tmp_path / "out"
+    write_tiny_dataset(root, n=4)
+    ckpt = tmp_path / "image2d.pt"
+    torch.save(ImageSegNet(width=4, depth=2).state_dict(), ckpt)
+    cfg = _cfg(root, out, ["ins_np+unc", "full"], "model.in_channels=44", "online.features=[color,image2d]",
+               "+online.image2d._target_=insconv.lit.checkpoint.image_features", f"+online.image2d.checkpoint={ckpt}")
+    pipe = pipeline_factory(cfg)(*parse_method("full"))
+    assert pipe.image2d is not None and pipe.scene.feature_names == ("color", "image2d")
+    run(cfg)
+    data = json.loads((out / "metrics.json").read_text())
+    assert set(data["methods"]) == {"ins_np+unc", "full"}
+    header = (out / "frames.csv").read_text().splitlines()[0]
+    assert "image2d_ms" in header
+
+
 def test_training_checkpoint_serves_the_online_methods(tmp_path):
     """``checkpoint=<ckpt>``: the network read without Lightning, the same outputs as the model."""
     from online.onlinekit import tiny_model

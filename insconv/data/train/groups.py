@@ -296,38 +296,45 @@ def scene_features(scene: Scene, features: Sequence[str], transform: GroupTransf
     return np.concatenate(cols, axis=1).astype(np.float32) if cols else np.zeros((len(scene), 0), np.float32)
 
 
-CHANGE_SET_FEATURES = ("color", "tsdf")
-"""The input features an online change set carries (colour and TSDF, no normals)."""
+ONLINE_FEATURES = ("color", "tsdf", "image2d")
+"""The input features an online scene has: a change set's colour and TSDF, and the image
+features its frames' 2D network outputs aggregate to (no normals)."""
 
 
 def change_set_channels(names: Sequence[str]) -> int:
-    """Number of network input channels of the change-set features ``names`` (see
+    """Number of network input channels of the online features ``names`` (see
     :func:`change_set_features`)."""
     return sum(FEATURE_CHANNELS[_check_name(n)] for n in names)
 
 
 def _check_name(name: str) -> str:
-    if name not in CHANGE_SET_FEATURES:
+    if name not in ONLINE_FEATURES:
         raise ValueError(
-            f"input feature {name!r} is not available online (the change sets carry colour and "
-            f"tsdf, no normals); choose from {list(CHANGE_SET_FEATURES)}"
+            f"input feature {name!r} is not available online (the online scene carries colour, tsdf "
+            f"and image features, no normals); choose from {list(ONLINE_FEATURES)}"
         )
     return name
 
 
-def change_set_features(names: Sequence[str], colors: np.ndarray, tsdf: np.ndarray) -> torch.Tensor:
-    """Network input features float32 ``[N, C]`` of change-set voxels in the order of ``names``,
+def change_set_features(names: Sequence[str], colors: np.ndarray, tsdf: np.ndarray,
+                        image2d: np.ndarray | None = None) -> torch.Tensor:  # fmt: skip
+    """Network input features float32 ``[N, C]`` of online voxels in the order of ``names``,
     as in training (:func:`scene_features` without augmentation).
 
     ``color``: colour uint8 ``[N, 3]`` mapped to ``[-1, 1]``; ``tsdf``: the normalised TSDF
-    value ``[N]`` in ``[-1, 1]``.
+    value ``[N]`` in ``[-1, 1]``; ``image2d``: the voxels' image features ``[N, IMAGE2D_CHANNELS]``.
     """
     cols = []
     for name in names:
-        if _check_name(name) == "color":
+        kind = _check_name(name)
+        if kind == "color":
             cols.append(color_feature(colors))
-        else:
+        elif kind == "tsdf":
             cols.append(tsdf.astype(np.float32)[:, None])
+        else:
+            if image2d is None:
+                raise ValueError("input feature 'image2d' needs the voxels' image features (a 2D network online)")
+            cols.append(np.asarray(image2d, np.float32))
     if not cols:
         raise ValueError("at least one input feature is needed")
     return torch.from_numpy(np.ascontiguousarray(np.concatenate(cols, axis=1)))
