@@ -44,5 +44,5 @@ seed: ${seed}
 max_scenes: null
 synthetic: null           # SyntheticConfig fields of the set to build (null: 24 train / 6 val, 5 cm)
 build_workers: 2          # processes building the synthetic set on first use
-image2d: null             # the 2D network for the image2d input (experiment=synthetic_image2d):
+image2d: null             # the 2D network of the image2d input (data=synthetic_image2d):
                           # {_target_: insconv.lit.checkpoint.image_features, checkpoint: <2D ckpt>, frame_step: 1}

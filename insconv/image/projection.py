@@ -140,10 +140,12 @@ class ViewAggregate:
         w = self._weight.data[rows]
         return self._sum.data[rows] / w.clamp_min(1e-300)[:, None]
 
-    def query(self, grid: Tensor) -> Tensor:
+    def query(self, grid: Tensor, fill_radius: int = 0) -> Tensor:
         """float32 [N, 2C + 1] per voxel of ``grid`` (int [N, 3]): mean, max, log(1 + pixels that hit
-        it); zeros for a voxel no pixel hit."""
-        rows = self._index.find(_grid_keys(grid.to(self.device)))
+        it). A voxel no pixel hit gets, with ``fill_radius`` r > 0, the weighted mean and the max over
+        the hit voxels within r (Chebyshev) of it, and 0 pixels; zeros when there are none either."""
+        grid = grid.to(self.device)
+        rows = self._index.find(_grid_keys(grid))
         out = torch.zeros(grid.shape[0], self.out_channels, dtype=torch.float32, device=self.device)
         seen = rows >= 0
         r = rows[seen]
@@ -151,4 +153,27 @@ class ViewAggregate:
         out[seen, :c] = self._mean(r).to(torch.float32)
         out[seen, c: 2 * c] = self._max.data[r]
         out[seen, 2 * c] = torch.log1p(self._pixels.data[r].to(torch.float32))
+        if fill_radius > 0 and not bool(seen.all()):
+            out[~seen] = self._neighbourhood(grid[~seen], fill_radius)
+        return out
+
+    def _neighbourhood(self, grid: Tensor, radius: int) -> Tensor:
+        """float32 [M, 2C + 1]: weighted mean and max over the hit voxels within ``radius`` of each of
+        ``grid`` [M, 3], pixel channel 0."""
+        if len(self) == 0:
+            return torch.zeros(grid.shape[0], self.out_channels, dtype=torch.float32, device=self.device)
+        steps = torch.arange(-radius, radius + 1, device=self.device)
+        offsets = torch.cartesian_prod(steps, steps, steps)  # [K, 3]
+        rows = self._index.find(_grid_keys((grid[:, None, :].to(torch.int64) + offsets).reshape(-1, 3)))
+        rows = rows.reshape(grid.shape[0], -1)
+        have = rows >= 0
+        safe = rows.clamp(min=0)
+        c = self.channels
+        out = torch.zeros(grid.shape[0], self.out_channels, dtype=torch.float32, device=self.device)
+        wsum = (self._weight.data[safe] * have).sum(1)
+        mean = (self._sum.data[safe] * have[..., None]).sum(1) / wsum.clamp_min(1e-300)[:, None]
+        mx = torch.where(have[..., None], self._max.data[safe], torch.tensor(float("-inf"), device=self.device))
+        any_hit = have.any(1)
+        out[any_hit, :c] = mean[any_hit].to(torch.float32)
+        out[any_hit, c: 2 * c] = mx.amax(1)[any_hit]
         return out

@@ -30,22 +30,26 @@ class ImageFeatures:
         net: the trained 2D network (its ``num_classes`` must give ``IMAGE2D_CHANNELS``).
         checkpoint_tag: short name of its checkpoint.
         frame_step: use every k-th frame of the reconstruction's frames.
+        fill_radius: a voxel no pixel hit takes the aggregate of the hit voxels within this many
+            voxels (:meth:`ViewAggregate.query`; 0: zeros).
 
-    ``tag`` (the cache file key) is the checkpoint tag, plus ``_step<k>`` for ``frame_step`` k > 1.
+    ``tag`` (the cache file key) is the checkpoint tag, plus ``_step<k>`` for ``frame_step`` k > 1
+    and ``_fill<r>`` for ``fill_radius`` r > 0.
         batch_size: frames per forward pass. device: where the network runs.
     """
 
     def __init__(self, net: ImageSegNet, checkpoint_tag: str, frame_step: int = 1, batch_size: int = 8,
-                 device: str = "cpu") -> None:  # fmt: skip
+                 device: str = "cpu", fill_radius: int = 0) -> None:  # fmt: skip
         if 2 * net.num_classes + 1 != IMAGE2D_CHANNELS:
             raise ValueError(f"2D network {checkpoint_tag}: {net.num_classes} classes, but the 3D input needs "
                              f"{(IMAGE2D_CHANNELS - 1) // 2} (data.image2d)")  # fmt: skip
-        if frame_step < 1 or batch_size < 1:
-            raise ValueError("image2d: frame_step and batch_size must be >= 1")
+        if frame_step < 1 or batch_size < 1 or fill_radius < 0:
+            raise ValueError("image2d: frame_step and batch_size must be >= 1, fill_radius >= 0")
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
-        self.frame_step, self.batch_size = int(frame_step), int(batch_size)
-        self.tag = str(checkpoint_tag) + (f"_step{self.frame_step}" if self.frame_step > 1 else "")
+        self.frame_step, self.batch_size, self.fill_radius = int(frame_step), int(batch_size), int(fill_radius)
+        self.tag = (str(checkpoint_tag) + (f"_step{self.frame_step}" if self.frame_step > 1 else "")
+                    + (f"_fill{self.fill_radius}" if self.fill_radius else ""))  # fmt: skip
 
     @torch.no_grad()
     def probabilities(self, colors: list[np.ndarray]) -> torch.Tensor:
@@ -83,7 +87,7 @@ class ImageFeatures:
             for n in sorted(k for k in at if k <= upto):
                 for lv in at.pop(n):
                     g = torch.from_numpy(np.ascontiguousarray(grids[lv], dtype=np.int32)).to(self.device)
-                    out[lv] = agg.query(g).cpu().numpy().astype(np.float16)
+                    out[lv] = agg.query(g, self.fill_radius).cpu().numpy().astype(np.float16)
 
         for i in frames:
             if any(n <= i for n in at):  # a prefix ends before this frame: aggregate what came before

@@ -151,12 +151,13 @@ def read_image_network(path: str | Path, map_location: str | torch.device = "cpu
     return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg, "sha1": digest}
 
 
-def image_features(checkpoint: str | None, frame_step: int = 1, batch_size: int = 8,
-                   device: str = "cpu") -> ImageFeatures:  # fmt: skip
+def image_features(checkpoint: str | None, frame_step: int = 1, batch_size: int = 8, device: str = "cpu",
+                   fill_radius: int = 0) -> ImageFeatures:  # fmt: skip
     """:class:`insconv.image.scene_features.ImageFeatures` of a 2D checkpoint (``data.image2d``), tagged by the
     first 12 hex digits of the file's SHA-1."""
     if not checkpoint:
         raise CheckpointError("data.image2d.checkpoint: not set; train the 2D network first (python train.py "
                               "experiment=image2d) and pass its best checkpoint")  # fmt: skip
     net, record = read_image_network(checkpoint)
-    return ImageFeatures(net, record["sha1"][:12], frame_step=frame_step, batch_size=batch_size, device=device)
+    return ImageFeatures(net, record["sha1"][:12], frame_step=frame_step, batch_size=batch_size, device=device,
+                         fill_radius=fill_radius)  # fmt: skip

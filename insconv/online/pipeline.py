@@ -358,7 +358,7 @@ class OnlinePipeline:
         if candidates.numel() == 0:
             return rows
         grid = torch.from_numpy(self.scene.grid[candidates.numpy()])
-        current = self._views.query(grid.to(self._views.device)).cpu()
+        current = self._views.query(grid.to(self._views.device), self.image2d.fill_radius).cpu()
         c = self._views.channels
         moved = (current[:, :c] - torch.from_numpy(self.scene.image2d[candidates.numpy(), :c])).abs().amax(1)
         in_rows = torch.zeros(len(self.scene), dtype=torch.bool)

@@ -89,3 +89,16 @@ def test_many_views_match_a_direct_computation():
         assert torch.allclose(out[i, :3], v[rows].mean(0), atol=1e-5)
         assert torch.equal(out[i, 3:6], v[rows].amax(0))
         assert math.isclose(float(out[i, 6]), math.log1p(int(rows.sum())), rel_tol=1e-6)
+
+
+def test_unhit_voxels_can_take_their_hit_neighbours_aggregate():
+    agg = ViewAggregate(channels=1)
+    agg.add(torch.tensor([[0, 0, 0], [0, 0, 0], [2, 0, 0]]), torch.tensor([[1.0], [3.0], [10.0]]))
+    q = torch.tensor([[1, 0, 0], [1, 1, 1], [5, 5, 5], [0, 0, 0]])
+    plain, filled = agg.query(q), agg.query(q, fill_radius=1)
+    assert plain[:3].abs().sum() == 0 and torch.equal(plain[3], filled[3])  # a hit voxel keeps its own
+    # (1, 0, 0): both neighbours, weighted by their pixels: (1 + 3 + 10) / 3; max 10; 0 pixels of its own
+    assert filled[0].tolist() == pytest.approx([14.0 / 3.0, 10.0, 0.0])
+    assert filled[1].tolist() == pytest.approx([14.0 / 3.0, 10.0, 0.0])  # diagonal neighbours count
+    assert filled[2].tolist() == [0.0, 0.0, 0.0]  # nothing within reach
+    assert ViewAggregate(channels=1).query(q, fill_radius=1).abs().sum() == 0
