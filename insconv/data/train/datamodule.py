@@ -88,6 +88,12 @@ def resolve_splits(available: Sequence[str], split_dir: Path, train_split: str, 
     return train, val
 
 
+def process_world(dm: LightningDataModule) -> tuple[int, int]:
+    """(processes, this one's rank) of the data module's trainer; (1, 0) without one."""
+    t = getattr(dm, "trainer", None)
+    return (1, 0) if t is None else (int(t.world_size), int(t.global_rank))
+
+
 def build_synthetic(root: Path, synthetic: dict | None, workers: int) -> None:
     """Build the synthetic set at ``root`` when absent (``synthetic``: SyntheticConfig fields,
     None: the embedded default)."""
@@ -271,14 +277,8 @@ class InsConvDataModule(LightningDataModule):
         return counts.tolist()
 
     # ------------------------------------------------------------------ loaders
-    def _world(self) -> tuple[int, int]:
-        t = getattr(self, "trainer", None)
-        if t is None:
-            return 1, 0
-        return int(t.world_size), int(t.global_rank)
-
     def _loader(self, ds: GroupDataset, batch_size: int, shuffle: bool, pad: bool) -> DataLoader:
-        world, rank = self._world()
+        world, rank = process_world(self)
         sampler = GroupSampler(len(ds), shuffle=shuffle, seed=self.seed, num_replicas=world, rank=rank, pad=pad)
         return DataLoader(
             ds, batch_size=batch_size, sampler=sampler, collate_fn=collate_groups,
@@ -288,7 +288,7 @@ class InsConvDataModule(LightningDataModule):
 
     def per_process_batch_size(self) -> int:
         """Training groups per batch in each process: ``batch_size`` split over the processes."""
-        world = self._world()[0]
+        world = process_world(self)[0]
         if self.batch_size % world:
             raise ValueError(f"data.batch_size={self.batch_size} groups per step cannot be split over {world} "
                              f"processes; use a multiple of {world}")  # fmt: skip
@@ -392,8 +392,7 @@ class FrameDataModule(LightningDataModule):
         return self.train_set.class_counts(num_classes)
 
     def _loader(self, ds: FrameDataset, batch_size: int, shuffle: bool, pad: bool) -> DataLoader:
-        t = getattr(self, "trainer", None)
-        world, rank = (1, 0) if t is None else (int(t.world_size), int(t.global_rank))
+        world, rank = process_world(self)
         sampler = GroupSampler(len(ds), shuffle=shuffle, seed=self.seed, num_replicas=world, rank=rank, pad=pad)
         return DataLoader(ds, batch_size=batch_size, sampler=sampler, collate_fn=collate_frames,
                           num_workers=self.num_workers, pin_memory=self.pin_memory,
