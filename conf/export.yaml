@@ -3,7 +3,8 @@
 #   python export/export.py ckpt=weights.safetensors model=m32      # plain state dict (+ model config)
 #   python -m export ckpt=... export=quick                          # small, fast validation
 # Writes out_dir/{format.json, config.json, weights.safetensors, neighbour_propagation.safetensors,
-# validation.json, validation.md, validation_error.png}; load with insconv.incremental.load(out_dir).
+# validation.json, validation.md, validation_error.png} (+ image2d_network.safetensors with the image2d input);
+# load with insconv.incremental.load(out_dir) (+ insconv.image.scene_features.load_image_features(out_dir)).
 # Exits non-zero (and writes nothing) when exact mode differs from full by more than export.exact_atol.
 defaults:
   - _self_
@@ -21,3 +22,7 @@ device: cpu                # cpu | cuda (validation and calibration run there)
 dtype: float32             # float32 | float64 (artifact dtype; the exact tolerance is for this dtype)
 seed: 0
 threads: null
+image2d:                   # the 2D network of the image2d input (color + image2d: 44 channels); the artifact carries it
+  checkpoint: null         # default: the one the 3D checkpoint records (trained with data.image2d); must be that one
+  fill_radius: null        # default: as recorded
+  frame_step: null         # default: as recorded

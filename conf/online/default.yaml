@@ -19,9 +19,11 @@ pipeline:
   drift_around_refresh: true
   image2d_threshold: 0.05      # image2d input: mean class-probability change that makes a voxel 'changed'
 
-features: [color]              # network input features, as in training (color, tsdf, image2d)
+features: null                 # network input features, as in training (color, tsdf, image2d); null: the
+                               # artifact's (an exported artifact records them), else [color]
 image2d: null                  # the 2D network of the image2d input, as in training (data.image2d):
-                               # {_target_: insconv.lit.checkpoint.image_features, checkpoint: <2D ckpt>}
+                               # {_target_: insconv.lit.checkpoint.image_features, checkpoint: <2D ckpt>};
+                               # null: the one the artifact carries (export takes it along)
 
 reconstruction:
   _target_: insconv.data.recon.tsdf.ReconstructionConfig

@@ -11,6 +11,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+IMAGE_NET_KEYS = ("in_channels", "num_classes", "width", "depth")
+"""The constructor arguments of :class:`ImageSegNet` (its ``config``)."""
+
 
 def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
@@ -39,6 +42,7 @@ class ImageSegNet(nn.Module):
         if depth < 1 or width < 1:
             raise ValueError(f"ImageSegNet: depth and width must be >= 1, got depth={depth} width={width}")
         self.in_channels, self.num_classes, self.width, self.depth = int(in_channels), int(num_classes), width, depth
+        self.config = dict(zip(IMAGE_NET_KEYS, (self.in_channels, self.num_classes, width, depth), strict=True))
         chans = [width * 2**i for i in range(depth)]
         self.down = nn.ModuleList()
         cin = in_channels

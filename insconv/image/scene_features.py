@@ -14,13 +14,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from insconv.data.cache import CacheParams, SceneCache, level_tag, write_image_features
 from insconv.data.datasets.scannet import scan_frames
 from insconv.data.scene import IMAGE2D_CHANNELS, FrameSequence, SkippedFrameWarning, frame_label
-from insconv.image.network import ImageSegNet
+from insconv.image.network import IMAGE_NET_KEYS, ImageSegNet
 from insconv.image.projection import ViewAggregate, backproject_pixels
+from insconv.incremental.artifact import FILES, ArtifactError, check_positive_ints, check_state_dict, read_inputs
 
 
 class ImageFeatures:
@@ -36,10 +38,11 @@ class ImageFeatures:
     ``tag`` (the cache file key) is the checkpoint tag, plus ``_step<k>`` for ``frame_step`` k > 1
     and ``_fill<r>`` for ``fill_radius`` r > 0.
         batch_size: frames per forward pass. device: where the network runs.
+        checkpoint: the file the network came from (recorded, not read).
     """
 
     def __init__(self, net: ImageSegNet, checkpoint_tag: str, frame_step: int = 1, batch_size: int = 8,
-                 device: str = "cpu", fill_radius: int = 0) -> None:  # fmt: skip
+                 device: str = "cpu", fill_radius: int = 0, checkpoint: str | None = None) -> None:  # fmt: skip
         if 2 * net.num_classes + 1 != IMAGE2D_CHANNELS:
             raise ValueError(f"2D network {checkpoint_tag}: {net.num_classes} classes, but the 3D input needs "
                              f"{(IMAGE2D_CHANNELS - 1) // 2} (data.image2d)")  # fmt: skip
@@ -48,14 +51,41 @@ class ImageFeatures:
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.frame_step, self.batch_size, self.fill_radius = int(frame_step), int(batch_size), int(fill_radius)
+        self.checkpoint_tag, self.checkpoint = str(checkpoint_tag), checkpoint
         self.tag = (str(checkpoint_tag) + (f"_step{self.frame_step}" if self.frame_step > 1 else "")
                     + (f"_fill{self.fill_radius}" if self.fill_radius else ""))  # fmt: skip
+
+    def record(self) -> dict:
+        """What a 3D network trained or exported with these features records of them (plain JSON
+        values: ``network`` config, ``checkpoint_tag``, ``checkpoint``, ``frame_step``, ``fill_radius``)."""
+        return {"network": dict(self.net.config), "checkpoint_tag": self.checkpoint_tag,
+                "checkpoint": self.checkpoint, "frame_step": self.frame_step, "fill_radius": self.fill_radius}
+
+    @classmethod
+    def from_record(cls, record: dict, state: dict[str, torch.Tensor], where: str, device: str = "cpu",
+                    batch_size: int = 8) -> ImageFeatures:  # fmt: skip
+        """The features of :meth:`record` with the 2D network's weights ``state`` (``ArtifactError``
+        naming ``where`` for a record or state dict that does not fit)."""
+        if not isinstance(record, dict):
+            raise ArtifactError(f"{where}: the image2d record must be a mapping, got {type(record).__name__}")
+        net = ImageSegNet(**check_positive_ints(record.get("network"), IMAGE_NET_KEYS, where, "image2d network"))
+        check_state_dict(net, state, where)
+        net.load_state_dict(state)
+        try:
+            return cls(net.eval(), str(record["checkpoint_tag"]), int(record["frame_step"]), batch_size, device,
+                       int(record["fill_radius"]), record.get("checkpoint"))  # fmt: skip
+        except (KeyError, TypeError, ValueError) as e:
+            raise ArtifactError(f"{where}: bad image2d record {record} ({e})") from e
 
     @torch.no_grad()
     def probabilities(self, colors: list[np.ndarray]) -> torch.Tensor:
         """float32 [B, num_classes, H, W] class probabilities of uint8 [H, W, 3] frames of one size."""
         x = torch.from_numpy(np.stack(colors)).to(self.device).permute(0, 3, 1, 2).float() / 255.0
         return torch.softmax(self.net(x), 1)
+
+    def views(self, voxel_size: float, depth_min: float, depth_max: float) -> FrameViews:
+        """An empty :class:`FrameViews` of these features on a reconstruction's grid and depth range."""
+        return FrameViews(self, voxel_size, depth_min, depth_max)
 
     def scene_levels(self, sequence: FrameSequence, prefix: dict[float, int], grids: dict[float, np.ndarray],
                      voxel_size: float, depth_min: float, depth_max: float) -> dict[float, np.ndarray]:  # fmt: skip
@@ -64,7 +94,7 @@ class ImageFeatures:
 
         A frame that cannot be read is skipped with a :class:`SkippedFrameWarning` naming it.
         """
-        agg = ViewAggregate(self.net.num_classes, self.device)
+        views = self.views(voxel_size, depth_min, depth_max)
         at: dict[int, list[float]] = {}
         for lv, n in prefix.items():
             at.setdefault(int(n), []).append(lv)
@@ -73,21 +103,16 @@ class ImageFeatures:
         pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # colour, depth, pose
 
         def flush() -> None:
-            if not pending:
-                return
-            probs = self.probabilities([c for c, _, _ in pending])
-            for (_, depth, pose), p in zip(pending, probs):
-                pix, grid = backproject_pixels(torch.from_numpy(depth).to(self.device), sequence.intrinsic, pose,
-                                               voxel_size, depth_min, depth_max)  # fmt: skip
-                if pix.numel():
-                    agg.add(grid, p.reshape(p.shape[0], -1)[:, pix].T)
+            if pending:
+                views.add([c for c, _, _ in pending], [d for _, d, _ in pending], [p for _, _, p in pending],
+                          sequence.intrinsic)  # fmt: skip
             pending.clear()
 
         def query(upto: int) -> None:  # levels whose prefix ends before frame ``upto``
             for n in sorted(k for k in at if k <= upto):
                 for lv in at.pop(n):
-                    g = torch.from_numpy(np.ascontiguousarray(grids[lv], dtype=np.int32)).to(self.device)
-                    out[lv] = agg.query(g, self.fill_radius).cpu().numpy().astype(np.float16)
+                    g = torch.from_numpy(np.ascontiguousarray(grids[lv], dtype=np.int32))
+                    out[lv] = views.query(g).numpy().astype(np.float16)
 
         for i in frames:
             if any(n <= i for n in at):  # a prefix ends before this frame: aggregate what came before
@@ -133,3 +158,51 @@ class ImageFeatures:
             for lv, f in feats.items():
                 write_image_features(Path(cache_root) / name, lv, self.tag, f)
         return len(todo)
+
+
+def load_image_features(artifact: str | Path, device: str = "cpu", batch_size: int = 8) -> ImageFeatures | None:
+    """The image features of an exported artifact's ``image2d`` input (None: it has none), with
+    neither Lightning nor Hydra. Raises :class:`~insconv.incremental.artifact.ArtifactError`."""
+    inputs, state = read_inputs(artifact)
+    if state is None:
+        return None
+    return ImageFeatures.from_record(inputs["image2d"], state, str(Path(artifact) / FILES["image2d"]), device,
+                                     batch_size)  # fmt: skip
+
+
+class FrameViews:
+    """The image features of a growing reconstruction: each frame's class probabilities added to
+    the voxels its pixels hit (:class:`~insconv.image.projection.ViewAggregate` on the
+    features' device), read per voxel as the 3D input's ``image2d`` channels.
+
+    Args:
+        features: the 2D network and its settings (``fill_radius`` of :meth:`query`).
+        voxel_size, depth_min, depth_max: the reconstruction's grid spacing and valid depth, metres.
+    """
+
+    def __init__(self, features: ImageFeatures, voxel_size: float, depth_min: float, depth_max: float) -> None:
+        self.features = features
+        self.voxel_size, self.depth_min, self.depth_max = float(voxel_size), float(depth_min), float(depth_max)
+        self.aggregate = ViewAggregate(features.net.num_classes, features.device)
+
+    @property
+    def nbytes(self) -> int:
+        return self.aggregate.nbytes
+
+    def add(self, colors: list[np.ndarray], depths: list[np.ndarray], poses: list[np.ndarray],
+            intrinsic: np.ndarray) -> Tensor:  # fmt: skip
+        """Add frames of one size (colour uint8 [H, W, 3], depth float [H, W] m, pose [4, 4]
+        camera-to-world; ``intrinsic`` [3, 3]) in one forward pass; the voxels they touched,
+        int32 [U, 3] on the CPU (in order of the frames; a voxel touched twice is listed twice)."""
+        probs = self.features.probabilities([np.ascontiguousarray(c) for c in colors])
+        touched = []
+        for depth, pose, p in zip(depths, poses, probs):
+            d = torch.from_numpy(np.asarray(depth, np.float32)).to(self.features.device)
+            pix, grid = backproject_pixels(d, intrinsic, pose, self.voxel_size, self.depth_min, self.depth_max)
+            if pix.numel():
+                touched.append(self.aggregate.add(grid, p.reshape(p.shape[0], -1)[:, pix].T).cpu())
+        return torch.cat(touched) if touched else torch.zeros(0, 3, dtype=torch.int32)
+
+    def query(self, grid: Tensor) -> Tensor:
+        """Image features float32 [M, IMAGE2D_CHANNELS] (CPU) of the voxels int [M, 3]."""
+        return self.aggregate.query(grid.to(self.aggregate.device), self.features.fill_radius).cpu()

@@ -7,7 +7,11 @@ An artifact is a directory::
                                        defaults (mode, up_rule), dtype, provenance
     weights.safetensors                InsConvNet state dict (BatchNorm running stats included)
     neighbour_propagation.safetensors  per SSC layer: <layer>.weight [C_in], .bias [], .gamma []
+    image2d_network.safetensors        (with the ``image2d`` input) the 2D network's state dict
     validation.json / .md / _error.png the export's validation report
+
+``config.json`` also records the network's input (``inputs``: feature names and, with the
+``image2d`` input, the 2D network's config and projection settings), read by :func:`read_inputs`.
 
 :func:`load` checks every part and raises :class:`ArtifactError` (a ``ValueError``) naming
 the file and the problem: missing file, unknown format or version, checksum mismatch, config
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -37,6 +42,7 @@ FILES = {
     "config": "config.json",
     "weights": "weights.safetensors",
     "neighbour": "neighbour_propagation.safetensors",
+    "image2d": "image2d_network.safetensors",
     "report_json": "validation.json",
     "report_md": "validation.md",
     "plot": "validation_error.png",
@@ -56,26 +62,33 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def check_model_config(cfg: object, where: str) -> dict[str, int]:
-    """The InsConvNet arguments of ``cfg`` as ints (``ArtifactError`` on missing / extra / bad
-    fields)."""
+def check_positive_ints(cfg: object, keys: Sequence[str], where: str, what: str) -> dict[str, int]:
+    """``cfg``'s fields ``keys`` (exactly those) as positive ints; ``ArtifactError`` naming ``where``
+    and ``what`` otherwise."""
     if not isinstance(cfg, dict):
-        raise ArtifactError(f"{where}: model config must be a mapping, got {type(cfg).__name__}")
-    missing = [k for k in NET_CONFIG_KEYS if k not in cfg]
-    extra = [k for k in cfg if k not in NET_CONFIG_KEYS]
+        raise ArtifactError(f"{where}: {what} config must be a mapping, got {type(cfg).__name__}")
+    missing = [k for k in keys if k not in cfg]
+    extra = [k for k in cfg if k not in keys]
     if missing or extra:
-        raise ArtifactError(f"{where}: model config fields missing {missing}, unknown {extra}")
+        raise ArtifactError(f"{where}: {what} config fields missing {missing}, unknown {extra}")
     out = {}
-    for k in NET_CONFIG_KEYS:
+    for k in keys:
         v = cfg[k]
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ArtifactError(f"{where}: model field {k!r} must be a positive int, got {v!r}")
+            raise ArtifactError(f"{where}: {what} field {k!r} must be a positive int, got {v!r}")
         out[k] = v
     return out
 
 
-def check_state_dict(model: InsConvNet, state: dict[str, torch.Tensor], where: str) -> None:
-    """Raise ``ArtifactError`` unless ``state`` has exactly the model's keys and shapes."""
+def check_model_config(cfg: object, where: str) -> dict[str, int]:
+    """The InsConvNet arguments of ``cfg`` as ints (``ArtifactError`` on missing / extra / bad
+    fields)."""
+    return check_positive_ints(cfg, NET_CONFIG_KEYS, where, "model")
+
+
+def check_state_dict(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str) -> None:
+    """Raise ``ArtifactError`` unless ``state`` has exactly the model's keys and shapes
+    (``model.config``: its constructor arguments, named in the message)."""
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
@@ -120,20 +133,33 @@ def parse_neighbour(tensors: dict[str, torch.Tensor], net: IncrementalNet, where
     return out
 
 
+def _state_of(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+
+
 def write_artifact(directory: str | Path, model: InsConvNet, neighbour: dict[str, NeighbourWeights],
-                   incremental: dict, report: dict | None = None, source: dict | None = None) -> Path:
+                   incremental: dict, report: dict | None = None, source: dict | None = None,
+                   inputs: dict | None = None, image2d: torch.nn.Module | None = None) -> Path:  # fmt: skip
     """Write an artifact into the existing empty ``directory`` (callers write into a temporary
-    directory and rename it, see :func:`insconv.tasks.export.export`)."""
+    directory and rename it, see :func:`insconv.tasks.export.export`).
+
+    inputs: the input record (plain JSON values): ``features`` (names) and, with the 2D network
+    ``image2d`` (its weights are written too), ``image2d`` (its config and projection settings).
+    """
     d = Path(directory)
     dtype = next(model.parameters()).dtype
     dname = {v: k for k, v in DTYPES.items()}.get(dtype)
     if dname is None:
         raise ArtifactError(f"unsupported model dtype {dtype}")
+    inputs = dict(inputs or {})
+    if ("image2d" in inputs) != (image2d is not None):
+        raise ArtifactError("inputs: an 'image2d' record goes with the 2D network's weights (image2d), and back")
     config = {"model": check_model_config(dict(model.config), "model"), "incremental": dict(incremental),
-              "dtype": dname, "source": dict(source or {})}
+              "dtype": dname, "source": dict(source or {}), "inputs": inputs}
+    if image2d is not None:
+        save_file(_state_of(image2d), str(d / FILES["image2d"]), metadata={"format": FORMAT_NAME})
     (d / FILES["config"]).write_text(json.dumps(config, indent=2, sort_keys=True))
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(d / FILES["weights"]),
-              metadata={"format": FORMAT_NAME})
+    save_file(_state_of(model), str(d / FILES["weights"]), metadata={"format": FORMAT_NAME})
     save_file(neighbour_tensors(neighbour), str(d / FILES["neighbour"]), metadata={"format": FORMAT_NAME})
     if report is not None:
         write_report(report, d, FILES)
@@ -181,15 +207,33 @@ def read_artifact(path: str | Path) -> tuple[dict, dict[str, torch.Tensor], dict
         if _sha256(p) != digest:
             raise ArtifactError(f"{p}: checksum mismatch (file modified or truncated)")
     config = _read_json(d / FILES["config"])
-    for field in ("model", "incremental", "dtype"):
-        if field not in config:
-            raise ArtifactError(f"{d / FILES['config']}: field {field!r} missing")
+    for key in ("model", "incremental", "dtype"):
+        if key not in config:
+            raise ArtifactError(f"{d / FILES['config']}: field {key!r} missing")
+    if "image2d" in (config.get("inputs") or {}) and FILES["image2d"] not in sums:
+        raise ArtifactError(f"{fmt_path}: no checksum for {FILES['image2d']} (config.json has an image2d network)")
     try:
         weights = load_file(str(d / FILES["weights"]))
         neighbour = load_file(str(d / FILES["neighbour"]))
     except Exception as e:  # noqa: BLE001 - safetensors raises several types
         raise ArtifactError(f"{d}: cannot read safetensors ({e})") from e
     return config, weights, neighbour
+
+
+def read_inputs(path: str | Path) -> tuple[dict, dict[str, torch.Tensor] | None]:
+    """The input record of an artifact (checksums checked; ``{}`` for an artifact without one)
+    and the 2D network's state dict (None without the ``image2d`` input)."""
+    d = Path(path)
+    config = read_artifact(d)[0]
+    inputs = config.get("inputs", {})
+    if not isinstance(inputs, dict):
+        raise ArtifactError(f"{d / FILES['config']}: field 'inputs' must be a mapping")
+    if "image2d" not in inputs:
+        return inputs, None
+    try:
+        return inputs, load_file(str(d / FILES["image2d"]))
+    except Exception as e:  # noqa: BLE001 - safetensors raises several types
+        raise ArtifactError(f"{d / FILES['image2d']}: cannot read safetensors ({e})") from e
 
 
 def load(path: str | Path, device: str | torch.device = "cpu", mode: str | None = None) -> IncrementalNet:

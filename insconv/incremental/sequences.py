@@ -238,11 +238,14 @@ def growth_sequence(coords: Tensor, feats: Tensor, num_frames: int = 20, seed: i
 def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_seed: int = 0,
                            room_type: str | None = "living_room", width: int = 160, height: int = 120,
                            features: tuple[str, ...] = ("color",), frame_step: int = 1,
-                           start_frames: int = 1) -> Sequence:
+                           start_frames: int = 1, image2d=None) -> Sequence:  # fmt: skip
     """A synthetic furnished room (:mod:`insconv.data.synth.rooms`) scanned along a handheld
     trajectory, rendered and integrated by the TSDF reconstructor of :mod:`insconv.data`:
     each frame's change set (new surface voxels + voxels whose colour / tsdf changed) becomes
-    a :class:`FrameInput` with the online input features ``features`` (``color``, ``tsdf``).
+    a :class:`FrameInput` with the online input features ``features`` (``color``, ``tsdf``,
+    ``image2d``: the aggregate of the 2D network ``image2d``'s class probabilities, an
+    :class:`~insconv.image.scene_features.ImageFeatures`, over the rendered frames so far, read at
+    the change set's voxels; a voxel outside the change sets keeps its earlier features).
 
     The trajectory has ``(num_frames + start_frames - 1) * frame_step`` poses; every
     ``frame_step`` integrations close a frame (their change sets merged, latest features
@@ -257,11 +260,15 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
     from insconv.data.synth.trajectory import generate_trajectory
     from insconv.data.train.groups import change_set_channels, change_set_features
 
+    if ("image2d" in features) != (image2d is not None):
+        raise ValueError(f"features {list(features)}: the 'image2d' input needs its 2D network (image2d) and back")
     room = generate_room(room_seed, room_type)
     total = (num_frames + max(0, start_frames - 1)) * frame_step
     traj = generate_trajectory(room, total, room_seed, width, height)
     renderer = RoomRenderer(room, traj.intrinsic, traj.width, traj.height)
-    rec = TSDFReconstructor(ReconstructionConfig(voxel_size=voxel_size))
+    rc = ReconstructionConfig(voxel_size=voxel_size)
+    rec = TSDFReconstructor(rc)
+    views = None if image2d is None else image2d.views(voxel_size, rc.depth_min, rc.depth_max)
     frames: list[FrameInput] = []
     pending: list = []
 
@@ -278,13 +285,17 @@ def reconstructed_sequence(voxel_size: float = 0.05, num_frames: int = 30, room_
         np.logical_or.at(is_new, inverse, new)
         coords = torch.cat([torch.zeros(last.shape[0], 1, dtype=torch.int32),
                             torch.from_numpy(grid[last].astype(np.int32))], dim=1)
-        frames.append(FrameInput(coords, change_set_features(features, col[last], tsdf[last]), int(is_new.sum())))
+        image = None if views is None else views.query(coords[:, 1:])
+        feats = change_set_features(features, col[last], tsdf[last], image)
+        frames.append(FrameInput(coords, feats, int(is_new.sum())))
         pending.clear()
 
     first = start_frames * frame_step
     for i, pose in enumerate(traj.poses):
         fr = renderer.render(pose, index=i)
         cs = rec.integrate(fr.depth, fr.color, traj.intrinsic, pose)
+        if views is not None and i % image2d.frame_step == 0:
+            views.add([fr.color], [fr.depth], [pose], traj.intrinsic)
         if len(cs):
             pending.append(cs)
         if i + 1 >= first and (i + 1 - first) % frame_step == 0:

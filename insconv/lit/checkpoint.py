@@ -20,6 +20,7 @@ import torch
 from safetensors.torch import load_file
 
 from insconv.image import ImageSegNet
+from insconv.image.network import IMAGE_NET_KEYS
 from insconv.image.scene_features import ImageFeatures
 from insconv.incremental.artifact import ArtifactError, check_model_config, check_state_dict
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
@@ -115,9 +116,6 @@ def read_network(
     return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg, "hyper_parameters": hparams}
 
 
-IMAGE_NET_KEYS = ("in_channels", "num_classes", "width", "depth")
-
-
 def infer_image_config(state: dict[str, torch.Tensor]) -> dict[str, int] | None:
     """ImageSegNet arguments from the keys and shapes of its state dict (None if not one)."""
     try:
@@ -160,4 +158,4 @@ def image_features(checkpoint: str | None, frame_step: int = 1, batch_size: int 
                               "experiment=image2d) and pass its best checkpoint")  # fmt: skip
     net, record = read_image_network(checkpoint)
     return ImageFeatures(net, record["sha1"][:12], frame_step=frame_step, batch_size=batch_size, device=device,
-                         fill_radius=fill_radius)  # fmt: skip
+                         fill_radius=fill_radius, checkpoint=record["checkpoint"])  # fmt: skip

@@ -56,6 +56,9 @@ class InsConvLitModule(LightningModule):
             recomputed (equal-weight average) from the last this-many training batches of the
             epoch with the current weights, so validation and checkpoints use statistics of
             the final weights rather than an EMA over the last few groups (0 = off).
+        image2d: with the ``image2d`` input, the record of the 2D network that made its image
+            features (:meth:`insconv.image.scene_features.ImageFeatures.record`); kept in the
+            checkpoint for export and the online pipeline, unused in training.
     """
 
     def __init__(
@@ -74,6 +77,7 @@ class InsConvLitModule(LightningModule):
         clustering: dict | None = None,
         min_region_size: int = 10,
         bn_recalibration: int = 32,
+        image2d: dict | None = None,
     ) -> None:
         super().__init__()
         loss, optimizer = plain_spec(loss, "loss"), plain_spec(optimizer, "optimizer")
@@ -84,7 +88,8 @@ class InsConvLitModule(LightningModule):
              "num_classes": int(num_classes), "embed_dim": int(embed_dim), "loss": loss,
              "optimizer": optimizer, "scheduler": scheduler, "class_names": class_names,
              "ignore_index": int(ignore_index), "clustering": plain_spec(clustering, "clustering"),
-             "min_region_size": int(min_region_size), "bn_recalibration": int(bn_recalibration)}  # fmt: skip
+             "min_region_size": int(min_region_size), "bn_recalibration": int(bn_recalibration),
+             "image2d": None if image2d is None else dict(image2d)}  # fmt: skip
         )
         self.net = InsConvNet(int(in_channels), int(m), int(levels), int(reps), int(num_classes), int(embed_dim))
         self.criterion = self._build_loss(loss)

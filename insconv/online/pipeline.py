@@ -43,7 +43,6 @@ from insconv.data.recon.tsdf import (
     check_frame_input,
 )
 from insconv.data.train.groups import change_set_channels
-from insconv.image.projection import ViewAggregate, backproject_pixels
 from insconv.image.scene_features import ImageFeatures
 from insconv.incremental.growth import GrowBuffer
 from insconv.metrics.approx_error import approx_error
@@ -271,7 +270,8 @@ class OnlinePipeline:
         """Start a new sequence."""
         self._recon: TSDFReconstructor | None = None  # made by the first frame (replays need none)
         self.scene = VoxelScene(self.recon_config.voxel_size, self.feature_names)
-        self._views = None if self.image2d is None else ViewAggregate(self.image2d.net.num_classes, self.image2d.device)
+        rc = self.recon_config
+        self._views = None if self.image2d is None else self.image2d.views(rc.voxel_size, rc.depth_min, rc.depth_max)
         self.instance_fusion.reset()
         self.semantic_fusion.reset()
         self._unc = row_buffer((), torch.float32, fill=float("nan"))
@@ -307,7 +307,8 @@ class OnlinePipeline:
         extra += self.selection.nbytes()
         net = self.network.nbytes() if self.config.incremental else 0
         fusion = self.semantic_fusion.nbytes() + self.instance_fusion.nbytes()
-        return self.scene.nbytes() + extra + net + fusion
+        views = 0 if self._views is None else self._views.nbytes
+        return self.scene.nbytes() + extra + net + fusion + views
 
     @property
     def recon(self) -> TSDFReconstructor:
@@ -342,11 +343,7 @@ class OnlinePipeline:
 
     def _add_view(self, color: np.ndarray, depth: np.ndarray, intrinsic: np.ndarray, pose: np.ndarray) -> Tensor:
         """Add the frame's class probabilities to the voxels' aggregates; the voxels it touched, int32 [U, 3]."""
-        probs = self.image2d.probabilities([np.ascontiguousarray(color)])[0]
-        rc = self.recon_config
-        pix, grid = backproject_pixels(torch.from_numpy(np.asarray(depth, np.float32)).to(self.image2d.device),
-                                       intrinsic, pose, rc.voxel_size, rc.depth_min, rc.depth_max)  # fmt: skip
-        return self._views.add(grid, probs.reshape(probs.shape[0], -1)[:, pix].T).cpu()
+        return self._views.add([color], [depth], [pose], intrinsic)
 
     def _image_changes(self, rows: Tensor, touched: Tensor) -> Tensor:
         """Set the image features of the change set's ``rows`` and of the scene's voxels among
@@ -358,8 +355,8 @@ class OnlinePipeline:
         if candidates.numel() == 0:
             return rows
         grid = torch.from_numpy(self.scene.grid[candidates.numpy()])
-        current = self._views.query(grid.to(self._views.device), self.image2d.fill_radius).cpu()
-        c = self._views.channels
+        current = self._views.query(grid)
+        c = self._views.aggregate.channels
         moved = (current[:, :c] - torch.from_numpy(self.scene.image2d[candidates.numpy(), :c])).abs().amax(1)
         in_rows = torch.zeros(len(self.scene), dtype=torch.bool)
         in_rows[rows] = True

@@ -13,6 +13,10 @@
    differs from full by more than ``export.exact_atol``;
 4. writes the artifact into a temporary directory beside ``out_dir``, loads it back with
    :func:`insconv.incremental.load`, checks it reproduces the model, and renames it.
+
+A network with the ``image2d`` input takes its 2D network along (``image2d``: by default the one
+its checkpoint records): the reconstructed sequences compute the image features with it and the
+artifact carries its weights and projection settings (:func:`insconv.image.scene_features.load_image_features`).
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from insconv.data.train.groups import change_set_channels
+from insconv.image.scene_features import ImageFeatures, load_image_features
 from insconv.incremental.artifact import (
     DTYPES,
     load,
@@ -43,7 +49,7 @@ from insconv.incremental.sequences import (
     room_sequence,
 )
 from insconv.incremental.validate import calibrate, full_forward, run_sequence, summarise
-from insconv.lit.checkpoint import CheckpointError, read_network
+from insconv.lit.checkpoint import CheckpointError, image_features, read_network
 from insconv.models.segmentation import InsConvNet
 from insconv.tasks._hydra import torch_device
 
@@ -55,19 +61,52 @@ class ExportError(RuntimeError):
     """The export cannot produce a valid artifact (bad input or failed validation)."""
 
 
+ONLINE_INPUTS = (("color",), ("color", "tsdf"), ("color", "image2d"), ("color", "tsdf", "image2d"))
+"""The input feature lists an exported network can take online, told apart by their channels."""
+
+
+# -- inputs -------------------------------------------------------------------------------------
+def input_features(in_channels: int, image2d: ImageFeatures | None) -> tuple[str, ...]:
+    """The online input features of a network with ``in_channels`` (with the 2D network ``image2d``
+    for the ``image2d`` input); :class:`ExportError` when none fits."""
+    for names in ONLINE_INPUTS:
+        if change_set_channels(names) == in_channels:
+            if ("image2d" in names) != (image2d is not None):
+                break
+            return names
+    options = ", ".join(f"{list(n)} ({change_set_channels(n)})" for n in ONLINE_INPUTS)
+    have = "with" if image2d is not None else "without"
+    raise ExportError(f"the model has {in_channels} input channels; online inputs are {options}: none fits "
+                      f"{have} a 2D network (image2d.checkpoint=<the 2D network of its data.image2d>)")  # fmt: skip
+
+
+def image_features_for(spec: dict | None, recorded: dict | None) -> ImageFeatures | None:
+    """The 2D network of the ``image2d`` input: ``spec`` (``checkpoint``, ``fill_radius``,
+    ``frame_step``; unset fields from the record) or what the 3D checkpoint records (``recorded``,
+    :meth:`ImageFeatures.record`); refuses a checkpoint that is not the recorded one."""
+    spec, recorded = dict(spec or {}), dict(recorded or {})
+    path = spec.get("checkpoint") or recorded.get("checkpoint")
+    if not path:
+        return None
+    settings = {k: int(spec[k] if spec.get(k) is not None else recorded.get(k, d))
+                for k, d in (("frame_step", 1), ("fill_radius", 0))}  # fmt: skip
+    try:
+        features = image_features(path, **settings)
+    except CheckpointError as e:
+        where = "image2d.checkpoint" if spec.get("checkpoint") else "the 2D network the 3D checkpoint records"
+        raise ExportError(f"{where}: {e}") from e
+    tag = recorded.get("checkpoint_tag")
+    if tag is not None and features.checkpoint_tag != tag:
+        raise ExportError(f"image2d.checkpoint {path} (tag {features.checkpoint_tag}) is not the 2D network the 3D "
+                          f"network was trained with: {recorded.get('checkpoint')} (tag {tag})")  # fmt: skip
+    return features
+
+
 # -- sequences ----------------------------------------------------------------------------------
-def _features_for(in_channels: int) -> tuple[str, ...]:
-    if in_channels == 3:
-        return ("color",)
-    if in_channels == 4:
-        return ("color", "tsdf")
-    raise ExportError(f"source 'reconstructed' provides colour (3) or colour+tsdf (4) channels; "
-                      f"the model has {in_channels} input channels (use source=room)")
-
-
-def make_sequences(spec: dict, in_channels: int) -> list[Sequence]:
+def make_sequences(spec: dict, in_channels: int, image2d: ImageFeatures | None = None) -> list[Sequence]:
     """Sequences of a calibration / validation spec: ``source`` (room | reconstructed |
-    growth), ``sequences``, ``frames``, ``voxel_size``, ``seed`` (+ source extras)."""
+    growth), ``sequences``, ``frames``, ``voxel_size``, ``seed`` (+ source extras); the
+    reconstructed source computes the network's online input features (:func:`input_features`)."""
     source = spec.get("source", "room")
     if source not in SOURCES:
         raise ExportError(f"sequence source must be one of {SOURCES}, got {source!r}")
@@ -87,13 +126,14 @@ def make_sequences(spec: dict, in_channels: int) -> list[Sequence]:
         else:
             out.append(reconstructed_sequence(vs, frames, room_seed=s, room_type=spec.get("room_type", "living_room"),
                                               width=int(spec.get("width", 160)), height=int(spec.get("height", 120)),
-                                              features=_features_for(in_channels),
-                                              frame_step=int(spec.get("frame_step", 2))))
+                                              features=input_features(in_channels, image2d),
+                                              frame_step=int(spec.get("frame_step", 2)), image2d=image2d))
     return out
 
 
 # -- the task -------------------------------------------------------------------------------------
-CONFIG_KEYS = ("ckpt", "model", "net_prefix", "out_dir", "overwrite", "device", "dtype", "seed", "threads", "export")
+CONFIG_KEYS = ("ckpt", "model", "net_prefix", "out_dir", "overwrite", "device", "dtype", "seed", "threads", "export",
+               "image2d")  # fmt: skip
 
 
 def _plain(cfg: Any) -> dict:
@@ -158,11 +198,14 @@ def export(cfg: Any) -> dict:
     model = model.to(device=torch_device(c.get("device")), dtype=dtype).eval()
     cfg_model = source["config"]
     log.info("exporting %s (%s): %s", source["checkpoint"], source["kind"], cfg_model)
+    image2d = image_features_for(c.get("image2d"), source["hyper_parameters"].get("image2d"))
+    features = input_features(cfg_model["in_channels"], image2d)
+    inputs = {"features": list(features), **({} if image2d is None else {"image2d": image2d.record()})}
 
     cal = dict(e.get("calibration") or {})
     val = dict(e.get("validation") or {})
     t0 = time.perf_counter()
-    cal_seqs = make_sequences(cal, cfg_model["in_channels"])
+    cal_seqs = make_sequences(cal, cfg_model["in_channels"], image2d)
     neighbour, cal_report = calibrate(
         model, cal_seqs, up_rule=up_rule, max_sites=int(cal.get("max_sites", 2000)), steps=int(cal.get("steps", 200)),
         lr=float(cal.get("lr", 0.05)), seed=int(c.get("seed", 0)), targets=cal.get("targets", "exact"),
@@ -171,7 +214,7 @@ def export(cfg: Any) -> dict:
     log.info("calibrated neighbour propagation on %d sequence(s) in %.1fs", len(cal_seqs), cal_seconds)
 
     t0 = time.perf_counter()
-    val_seqs = make_sequences(val, cfg_model["in_channels"])
+    val_seqs = make_sequences(val, cfg_model["in_channels"], image2d)
     seq_reports, records = [], []
     for seq in val_seqs:
         rec = run_sequence(model, seq, ("exact", "ins", "ins_np"), neighbour, up_rule, val.get("refresh_every"))
@@ -185,7 +228,7 @@ def export(cfg: Any) -> dict:
     verdict = (f"exact mode max abs feature error {exact_err:.3g} (worst: {worst[1]} frame {worst[2]}) "
                f"{'<=' if passed else '>'} tolerance {atol:g} ({str(dtype).replace('torch.', '')})")
     report = {
-        "meta": {"checkpoint": source["checkpoint"], "kind": source["kind"], "model": cfg_model,
+        "meta": {"checkpoint": source["checkpoint"], "kind": source["kind"], "model": cfg_model, "inputs": inputs,
                  "dtype": str(dtype).replace("torch.", ""), "default_mode": mode, "up_rule": up_rule,
                  "exact_atol": atol, "calibration": cal, "validation": val,
                  "calibration_seconds": round(cal_seconds, 2),
@@ -200,8 +243,9 @@ def export(cfg: Any) -> dict:
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
     try:
         write_artifact(tmp, model, neighbour, {"mode": mode, "up_rule": up_rule}, report,
-                       {**source, "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S")})
-        _check_round_trip(tmp, model, val_seqs[0], atol)
+                       {**source, "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S")}, inputs,
+                       None if image2d is None else image2d.net)  # fmt: skip
+        _check_round_trip(tmp, model, val_seqs[0], atol, image2d)
         _publish_permissions(tmp)
         _replace_dir(tmp, out, bool(c.get("overwrite", False)))
     except BaseException:
@@ -211,8 +255,15 @@ def export(cfg: Any) -> dict:
     return {"out_dir": str(out), "passed": passed, "verdict": verdict, "summary": summary}
 
 
-def _check_round_trip(path: Path, model: InsConvNet, seq: Sequence, atol: float) -> None:
-    """The written artifact, loaded back, must reproduce the model's full forward."""
+def _check_round_trip(path: Path, model: InsConvNet, seq: Sequence, atol: float,
+                      image2d: ImageFeatures | None) -> None:  # fmt: skip
+    """The written artifact, loaded back, must reproduce the model's full forward and carry the 2D
+    network's weights."""
+    if image2d is not None:
+        loaded = load_image_features(path)
+        ref = image2d.net.state_dict()
+        if loaded is None or any(not torch.equal(v.cpu(), ref[k].cpu()) for k, v in loaded.net.state_dict().items()):
+            raise ExportError("artifact round trip: the 2D network read back differs from the exported one")
     net = load(path, next(model.parameters()).device, mode="exact")
     f0 = seq.frames[0]
     out = net.reset(f0.coords, f0.feats)

@@ -1,8 +1,9 @@
 """Online evaluation task: ``run(cfg)`` (``mode=online`` or ``mode=ablation``) behind eval.py.
 
 Composes ``conf/online.yaml``. The network comes from an exported artifact (``artifact=``:
-every method), a Lightning checkpoint (``checkpoint=``) or a model config with random weights
-(``model=``, for mechanics only). Writes into ``out_dir``: ``metrics.json``, ``report.md``,
+every method; with its input features and, for the ``image2d`` input, its 2D network), a
+Lightning checkpoint (``checkpoint=``) or a model config with random weights (``model=``, for
+mechanics only). Writes into ``out_dir``: ``metrics.json``, ``report.md``,
 ``curves.png``, ``timing.png``, per-scene coloured PLYs and, on request, per-frame predictions
 and ScanNet submission files. Standalone: ``python -m insconv.tasks.online [overrides]``.
 """
@@ -24,6 +25,8 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from insconv.data.train.groups import feature_channels
+from insconv.image.scene_features import ImageFeatures, load_image_features
+from insconv.incremental.artifact import read_inputs
 from insconv.lit import load_model  # the Lightning-free checkpoint reader
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
 from insconv.online.ablation import AblationSpec, ModelSet, run_ablation
@@ -51,7 +54,7 @@ def _network_of_training_config(cfg: DictConfig) -> InsConvNet:
     if missing:
         raise ValueError(f"model: the config ({m.get('_target_')}) lacks the network fields {missing}")
     kw = {k: int(m[k]) for k in NET_CONFIG_KEYS if k != "in_channels"}
-    in_channels = m.get("in_channels") or feature_channels(tuple(cfg.online.features))
+    in_channels = m.get("in_channels") or feature_channels(online_features(cfg))
     return InsConvNet(in_channels=int(in_channels), **kw)
 
 
@@ -94,6 +97,21 @@ def network_factory(cfg: DictConfig) -> Callable[[str], IncrementalNetwork | Pla
     return make
 
 
+def online_features(cfg: DictConfig) -> tuple[str, ...]:
+    """The network's input features: ``online.features``, else the ones the artifact records, else colour."""
+    if cfg.online.get("features"):
+        return tuple(cfg.online.features)
+    recorded = read_inputs(cfg.artifact)[0].get("features") if cfg.get("artifact") else None
+    return tuple(recorded or ("color",))
+
+
+def online_image_features(cfg: DictConfig) -> ImageFeatures | None:
+    """The 2D network of the ``image2d`` input: ``online.image2d``, else the one the artifact carries."""
+    if cfg.online.get("image2d"):
+        return instantiate(cfg.online.image2d)
+    return load_image_features(cfg.artifact, str(torch_device(cfg.get("device")))) if cfg.get("artifact") else None
+
+
 def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None = None
                      ) -> Callable[..., OnlinePipeline]:
     """``(method, uncertainty, fusion=None, **PipelineConfig overrides) -> OnlinePipeline`` from
@@ -101,7 +119,8 @@ def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None 
     oc = cfg.online
     make_network = make_network or network_factory(cfg)
     pipe_kw = OmegaConf.to_container(oc.pipeline, resolve=True)
-    image2d = instantiate(oc.image2d) if oc.get("image2d") else None  # one 2D network for every pipeline
+    image2d = online_image_features(cfg)  # one 2D network for every pipeline
+    features = online_features(cfg)
 
     def make(method: str, uncertainty: bool, fusion: Mapping[str, Any] | None = None,
              **overrides: Any) -> OnlinePipeline:
@@ -112,7 +131,7 @@ def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None 
             clusterer=instantiate(oc.clustering),
             instance_fusion=instantiate(oc.instance_fusion, **(fusion or {})),
             semantic_fusion=instantiate(oc.semantic_fusion),
-            feature_names=tuple(oc.features),
+            feature_names=features,
             image2d=image2d,
         )
 

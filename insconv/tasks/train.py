@@ -39,7 +39,10 @@ def build_data_and_model(cfg: DictConfig) -> tuple[Any, Any]:
             f"model.in_channels={in_channels} but data.features {list(cfg.data.features)} give "
             f"{datamodule.in_channels} channels (leave model.in_channels null)"
         )
-    return datamodule, instantiate(cfg.model, in_channels=int(in_channels), loss=to_primitive(cfg.get("loss")))
+    image2d = getattr(datamodule, "image2d", None)  # the 3D input's 2D network, recorded in the checkpoint
+    extra = {} if image2d is None else {"image2d": image2d.record()}
+    return datamodule, instantiate(cfg.model, in_channels=int(in_channels), loss=to_primitive(cfg.get("loss")),
+                                   **extra)  # fmt: skip
 
 
 def build(cfg: DictConfig) -> tuple[Any, Any, Any]:

@@ -100,3 +100,22 @@ def test_a_mismatched_network_or_config_is_refused(scans, tmp_path):
     uncomputed = SceneCache(root / "cache", image2d="0123456789ab")
     with pytest.raises(ValueError, match=r"image2d_0123456789ab.npy: missing file"):
         uncomputed.complete("scene0000_00")
+
+
+def test_a_3d_network_trained_on_image_features_records_its_2d_network(scans):
+    """experiment=synthetic_image2d: the LightningModule's hyper-parameters name the 2D checkpoint,
+    its tag and projection settings (what export and the online pipeline read)."""
+    import hashlib
+
+    from trainkit import compose_train
+
+    from insconv.tasks.train import build_data_and_model
+
+    root, raw, ckpt = scans
+    cfg = compose_train(["experiment=synthetic_image2d", "data.dataset=scannet", f"data.root={raw}",
+                         f"data.cache_dir={root / 'cache'}", f"data.image2d.checkpoint={ckpt}"])  # fmt: skip
+    _, model = build_data_and_model(cfg)
+    record = model.hparams["image2d"]
+    assert record["checkpoint"] == str(ckpt.resolve()) and record["fill_radius"] == 1
+    assert record["checkpoint_tag"] == hashlib.sha1(ckpt.read_bytes()).hexdigest()[:12]
+    assert record["network"] == {"in_channels": 3, "num_classes": 20, "width": 4, "depth": 2}

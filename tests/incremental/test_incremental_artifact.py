@@ -225,3 +225,34 @@ def test_unreadable_json_and_safetensors(artifact):
     _rewrite_checksum(d, FILES["config"])
     with pytest.raises(ArtifactError, match="config.json"):
         load(d)
+
+
+def test_the_image2d_network_travels_with_the_artifact(tmp_path):
+    """inputs + the 2D network: read back equal; a missing checksum or a network that does not fit
+    its record is refused, naming the file."""
+    from insconv.image import ImageSegNet
+    from insconv.image.scene_features import ImageFeatures, load_image_features
+
+    torch.manual_seed(0)
+    image = ImageSegNet(width=4, depth=2).eval()
+    record = ImageFeatures(image, "abc123", fill_radius=1).record()
+    d = tmp_path / "art"
+    d.mkdir()
+    write_artifact(d, tiny_model(), {}, {"mode": "ins_np", "up_rule": "restrict"},
+                   inputs={"features": ["color"], "image2d": record}, image2d=image)  # fmt: skip
+    features = load_image_features(d)
+    assert features.tag == "abc123_fill1" and features.net.config == image.config
+    assert all(torch.equal(v, image.state_dict()[k]) for k, v in features.net.state_dict().items())
+    with pytest.raises(ArtifactError, match="an 'image2d' record goes with the 2D network"):
+        write_artifact(tmp_path, tiny_model(), {}, {}, inputs={"features": ["color"]}, image2d=image)
+    cfg = json.loads((d / FILES["config"]).read_text())
+    cfg["inputs"]["image2d"]["network"]["width"] = 8
+    (d / FILES["config"]).write_text(json.dumps(cfg))
+    _rewrite_checksum(d, FILES["config"])
+    with pytest.raises(ArtifactError, match=r"image2d_network.safetensors.*tensor 'down.0.0.0.weight' has shape"):
+        load_image_features(d)
+    fmt = json.loads((d / FILES["format"]).read_text())
+    fmt["files"].pop(FILES["image2d"])
+    (d / FILES["format"]).write_text(json.dumps(fmt))
+    with pytest.raises(ArtifactError, match="no checksum for image2d_network.safetensors"):
+        load_image_features(d)

@@ -153,3 +153,56 @@ def test_export_checkpoint_of_the_lightning_module(tmp_path):
     assert net.model.config == {"in_channels": 3, "m": 4, "levels": 3, "reps": 1, "num_classes": 5, "embed_dim": 3}
     for k, v in lit.net.state_dict().items():
         assert torch.equal(net.model.state_dict()[k], v)
+
+
+def _image2d_checkpoint(path: Path, seed: int = 0) -> Path:
+    from insconv.image import ImageSegNet
+
+    torch.manual_seed(seed)
+    net = ImageSegNet(width=4, depth=2)
+    with torch.no_grad():  # non-trivial BatchNorm statistics
+        net.train()(torch.rand(2, 3, 32, 40))
+    torch.save(net.eval().state_dict(), path)
+    return path
+
+
+def _image2d_3d_checkpoint(tmp_path: Path, image_ckpt: Path, fill_radius: int = 1) -> Path:
+    """A 3D checkpoint trained with the image2d input: 44 channels, the 2D network's record in its hparams."""
+    from insconv.lit.checkpoint import image_features
+
+    model = tiny_model(torch.float32, m=4, levels=3, reps=1, seed=12, in_channels=44)
+    ck = _lightning_ckpt(model, tmp_path / "img3d.ckpt")
+    obj = torch.load(ck, weights_only=True)
+    obj["hyper_parameters"]["image2d"] = image_features(str(image_ckpt), fill_radius=fill_radius).record()
+    torch.save(obj, ck)
+    return ck
+
+
+def test_export_takes_the_recorded_2d_network_along(tmp_path):
+    """A network with the image2d input: the artifact carries the 2D network its checkpoint records
+    (weights and projection settings), read back without Lightning or Hydra."""
+    from insconv.image.scene_features import load_image_features
+    from insconv.incremental.artifact import read_inputs
+
+    image_ckpt = _image2d_checkpoint(tmp_path / "image2d.pt")
+    out = tmp_path / "art"
+    res = export(_cfg(f"ckpt={_image2d_3d_checkpoint(tmp_path, image_ckpt)}", f"out_dir={out}"))
+    assert res["passed"] and (out / "image2d_network.safetensors").is_file()
+    inputs, _ = read_inputs(out)
+    assert inputs["features"] == ["color", "image2d"]
+    features = load_image_features(out)
+    assert features.fill_radius == 1 and features.checkpoint == str(image_ckpt.resolve())
+    saved = torch.load(image_ckpt, weights_only=True)
+    assert all(torch.equal(v, saved[k]) for k, v in features.net.state_dict().items())
+    assert load(out).model.config["in_channels"] == 44
+
+
+def test_export_refuses_a_2d_network_that_is_not_the_recorded_one(tmp_path):
+    ck = _image2d_3d_checkpoint(tmp_path, _image2d_checkpoint(tmp_path / "a.pt", seed=0))
+    other = _image2d_checkpoint(tmp_path / "b.pt", seed=1)
+    with pytest.raises(ExportError, match="is not the 2D network the 3D network was trained with"):
+        export(_cfg(f"ckpt={ck}", f"image2d.checkpoint={other}", f"out_dir={tmp_path / 'art'}"))
+    model = tiny_model(torch.float32, m=4, levels=3, reps=1, seed=12, in_channels=44)
+    with pytest.raises(ExportError, match=r"44 input channels.*none fits without a 2D network"):
+        export(_cfg(f"ckpt={_lightning_ckpt(model, tmp_path / 'bare.ckpt')}", f"out_dir={tmp_path / 'art'}"))
+    assert not (tmp_path / "art").exists()

@@ -216,6 +216,32 @@ def test_the_image2d_input_runs_online_from_the_config(tmp_path):
     assert "image2d_ms" in header
 
 
+def test_an_artifact_with_the_image2d_input_brings_its_2d_network_online(tmp_path):
+    """An exported artifact of a network with the image2d input: its recorded features and 2D
+    network drive the pipeline without online.features / online.image2d."""
+    from insconv.image import ImageSegNet
+    from insconv.image.scene_features import ImageFeatures
+    from insconv.incremental.artifact import write_artifact
+    from insconv.models import InsConvNet
+
+    root, out = tmp_path / "ds", tmp_path / "out"
+    write_tiny_dataset(root, n=3)
+    torch.manual_seed(0)
+    image = ImageSegNet(width=4, depth=2).eval()
+    art = tmp_path / "artifact"
+    art.mkdir()
+    record = ImageFeatures(image, "abc123", fill_radius=1).record()
+    write_artifact(art, InsConvNet(in_channels=44, m=4, levels=3, reps=1, embed_dim=4),
+                   {}, {"mode": "ins_np", "up_rule": "restrict"},
+                   inputs={"features": ["color", "image2d"], "image2d": record}, image2d=image)  # fmt: skip
+    cfg = _cfg(root, out, ["ins_np+unc"], f"artifact={art}")
+    pipe = pipeline_factory(cfg)(*parse_method("ins_np+unc"))
+    assert pipe.scene.feature_names == ("color", "image2d") and pipe.image2d.tag == "abc123_fill1"
+    summary = run(cfg)
+    assert summary["methods"]["ins_np+unc"]["timing"]["frames"] == 3
+    assert "image2d_ms" in (out / "frames.csv").read_text().splitlines()[0]
+
+
 def test_training_checkpoint_serves_the_online_methods(tmp_path):
     """``checkpoint=<ckpt>``: the network read without Lightning, the same outputs as the model."""
     from online.onlinekit import tiny_model
