@@ -1,8 +1,10 @@
 """New-pixel-only 2D inference against the dense 2D run, per frame of a scan: the pixels a
-frame brings something new (those whose voxel the frame's TSDF change set adds or changes),
-the exact form's logits there (``insconv.image.new_pixels.logits_at``) against the whole frame's
-(``ImageSegNet``), its time, its share of the dense run's multiply-adds and its largest
-deviation from the dense logits at those pixels.
+frame brings something new (those whose voxel the frame's TSDF change set adds or changes;
+``--new-only``: those it adds), the exact form's logits there (``insconv.image.new_pixels.logits_at``:
+the per-layer boxes alone, and as served, the dense run above 40 % of its work) against the
+whole frame's (``ImageSegNet``): times, the boxes' share of the dense run's multiply-adds, the
+floor of any exact form (the multiply-adds of the positions the wanted pixels need, per
+position), and the largest deviation from the dense logits at those pixels.
 
     .venv/bin/python bench/image2d_new_pixels.py                                 # a val room of data/synthetic
     .venv/bin/python bench/image2d_new_pixels.py --checkpoint <2D ckpt> --scan data/synthetic/scans/scene0024_00
@@ -33,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=60, help="first frames of the scan (%(default)s)")
     p.add_argument("--voxel-size", type=float, default=0.05, help="(%(default)s)")
     p.add_argument("--threads", type=int, default=1, help="(%(default)s)")
+    p.add_argument("--new-only", action="store_true", help="only the pixels of voxels the frame adds")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     net = read_image_network(a.checkpoint)[0] if a.checkpoint else ImageSegNet().eval()
@@ -46,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         fr, pose = seq.frame(i), seq.pose(i)
         cs = recon.integrate(fr.depth, fr.color, seq.intrinsic, pose)
         pix, grid = backproject_pixels(fr.depth, seq.intrinsic, pose, rc.voxel_size, rc.depth_min, rc.depth_max)
-        new = np.isin(pack_grid(grid.numpy()), pack_grid(cs.grid))
+        new = np.isin(pack_grid(grid.numpy()), pack_grid(cs.grid[cs.is_new] if a.new_only else cs.grid))
         mask = torch.zeros(fr.depth.size, dtype=torch.bool)
         mask[pix[torch.from_numpy(new)]] = True
         mask = mask.reshape(fr.depth.shape)
@@ -55,20 +58,25 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             dense = net(image[None])[0]
         t1 = time.perf_counter()
-        run = logits_at(net, image, mask)
+        boxes = logits_at(net, image, mask, dense_above=1.0)
         t2 = time.perf_counter()
-        err = float((run.logits - dense[:, mask].T).abs().max()) if mask.any() else 0.0
-        rows.append((float(mask.float().mean()), run.work_fraction, t1 - t0, t2 - t1, err))
+        served = logits_at(net, image, mask)
+        t3 = time.perf_counter()
+        err = max(float((run.logits - dense[:, mask].T).abs().max()) for run in (boxes, served)) if mask.any() else 0.0
+        rows.append((float(mask.float().mean()), boxes.work_fraction, boxes.needed_fraction, t1 - t0, t2 - t1,
+                     t3 - t2, err))  # fmt: skip
     r = np.array(rows[1:])  # frame 0: everything is new
-    frac, work, dense_s, sparse_s, err = r.T
+    frac, work, floor, dense_s, boxes_s, served_s, err = r.T
     print(f"{a.scan.name}, frames 1-{len(rows) - 1}, {seq.width}x{seq.height}, ImageSegNet width {net.width} depth "
-          f"{net.depth}, {a.threads} thread(s)\n")  # fmt: skip
-    print("| statistic | new pixels | work (of dense) | dense ms | new-pixel ms | new-pixel / dense | max abs dev |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+          f"{net.depth}, {'new' if a.new_only else 'new and changed'} voxels' pixels, {a.threads} thread(s)\n")
+    print("| statistic | pixels | box work | floor work | dense ms | boxes ms | served ms | served / dense | "
+          "max abs dev |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |")  # fmt: skip
     for name, f in (("median", np.median), ("mean", np.mean), ("p90", lambda v: np.percentile(v, 90))):
-        print(f"| {name} | {100 * f(frac):.1f} % | {100 * f(work):.1f} % | {1e3 * f(dense_s):.1f} | "
-              f"{1e3 * f(sparse_s):.1f} | {f(sparse_s / dense_s):.2f} | {f(err):.1e} |")  # fmt: skip
-    print(f"\nsum over the frames: new-pixel / dense = {sparse_s.sum() / dense_s.sum():.2f}")
+        print(f"| {name} | {100 * f(frac):.1f} % | {100 * f(work):.1f} % | {100 * f(floor):.1f} % | "
+              f"{1e3 * f(dense_s):.1f} | {1e3 * f(boxes_s):.1f} | {1e3 * f(served_s):.1f} | "
+              f"{f(served_s / dense_s):.2f} | {f(err):.1e} |")  # fmt: skip
+    print(f"\nsum over the frames / dense: boxes {boxes_s.sum() / dense_s.sum():.2f}, served "
+          f"{served_s.sum() / dense_s.sum():.2f}; floor of any exact form {floor.mean():.2f} of the dense work")
     return 0
 
 

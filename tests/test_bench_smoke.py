@@ -139,6 +139,22 @@ def test_image2d_new_pixels_runs(tmp_path):
                           "--voxel-size", "0.1"], capture_output=True, text=True, timeout=300,
                          cwd=tmp_path)  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "| median |" in res.stdout and "new-pixel / dense" in res.stdout, res.stdout
-    dev = float(res.stdout.split("| median |")[1].split("|")[5])  # the max abs deviation column
-    assert dev < 1e-4
+    assert "| median |" in res.stdout and "served / dense" in res.stdout, res.stdout
+    cols = res.stdout.split("| median |")[1].split("|")
+    assert float(cols[7]) < 1e-4  # the max abs deviation
+    assert float(cols[2].rstrip(" %")) <= float(cols[1].rstrip(" %"))  # the floor below the boxes' work
+
+
+def test_image2d_online_runs(tmp_path):
+    """The pipeline with the whole frame against new pixels only, from an artifact with a 2D network."""
+    from online.onlinekit import write_image2d_artifact, write_tiny_dataset
+
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=4)
+    art = write_image2d_artifact(tmp_path / "artifact")
+    res = subprocess.run([sys.executable, str(BENCH / "image2d_online.py"), "--artifact", str(art), "--root",
+                          str(root), "--frames", "4"], capture_output=True, text=True, timeout=300,
+                         cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "| all | 100.0 / 100.0 % |" in res.stdout and "| new |" in res.stdout, res.stdout
+    assert "2D stage, new / all:" in res.stdout

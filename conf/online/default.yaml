@@ -18,6 +18,8 @@ pipeline:
   drift_every: 0               # error vs a full forward every k frames (0: only around refreshes)
   drift_around_refresh: true
   image2d_threshold: 0.05      # image2d input: mean class-probability change that makes a voxel 'changed'
+  image2d_pixels: all          # image2d input: all (the 2D network on the whole frame) | new (only pixels of
+                               # new / changed voxels, exact on their receptive field)
 
 features: null                 # network input features, as in training (color, tsdf, image2d); null: the
                                # artifact's (an exported artifact records them), else [color]

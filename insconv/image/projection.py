@@ -21,7 +21,8 @@ from insconv.incremental.growth import GrowBuffer, KeyRows
 from insconv.sparse.coords import pack_keys
 
 
-def _grid_keys(grid: Tensor) -> Tensor:
+def voxel_keys(grid: Tensor) -> Tensor:
+    """int64 [M] keys of int [M, 3] voxels (batch 0 of :func:`insconv.sparse.coords.pack_keys`)."""
     return pack_keys(torch.nn.functional.pad(grid.to(torch.int64), (1, 0)))
 
 
@@ -112,7 +113,7 @@ class ViewAggregate:
             weights.to(self.device, torch.float64))  # fmt: skip
         if q.shape != (grid.shape[0],) or bool((q <= 0).any()):
             raise ValueError("ViewAggregate.add: weights must be [P] and > 0")
-        keys, inverse = torch.unique(_grid_keys(grid), return_inverse=True)
+        keys, inverse = torch.unique(voxel_keys(grid), return_inverse=True)
         u = keys.numel()
         vsum = torch.zeros(u, self.channels, dtype=torch.float64, device=self.device)
         vsum.index_add_(0, inverse, values.to(torch.float64) * q[:, None])
@@ -145,7 +146,7 @@ class ViewAggregate:
         it). A voxel no pixel hit gets, with ``fill_radius`` r > 0, the weighted mean and the max over
         the hit voxels within r (Chebyshev) of it, and 0 pixels; zeros when there are none either."""
         grid = grid.to(self.device)
-        rows = self._index.find(_grid_keys(grid))
+        rows = self._index.find(voxel_keys(grid))
         out = torch.zeros(grid.shape[0], self.out_channels, dtype=torch.float32, device=self.device)
         seen = rows >= 0
         r = rows[seen]
@@ -164,7 +165,7 @@ class ViewAggregate:
             return torch.zeros(grid.shape[0], self.out_channels, dtype=torch.float32, device=self.device)
         steps = torch.arange(-radius, radius + 1, device=self.device)
         offsets = torch.cartesian_prod(steps, steps, steps)  # [K, 3]
-        rows = self._index.find(_grid_keys((grid[:, None, :].to(torch.int64) + offsets).reshape(-1, 3)))
+        rows = self._index.find(voxel_keys((grid[:, None, :].to(torch.int64) + offsets).reshape(-1, 3)))
         rows = rows.reshape(grid.shape[0], -1)
         have = rows >= 0
         safe = rows.clamp(min=0)

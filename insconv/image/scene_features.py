@@ -21,7 +21,8 @@ from insconv.data.cache import CacheParams, SceneCache, level_tag, write_image_f
 from insconv.data.datasets.scannet import scan_frames
 from insconv.data.scene import IMAGE2D_CHANNELS, FrameSequence, SkippedFrameWarning, frame_label
 from insconv.image.network import IMAGE_NET_KEYS, ImageSegNet
-from insconv.image.projection import ViewAggregate, backproject_pixels
+from insconv.image.new_pixels import logits_at
+from insconv.image.projection import ViewAggregate, backproject_pixels, voxel_keys
 from insconv.incremental.artifact import FILES, ArtifactError, check_positive_ints, check_state_dict, read_inputs
 
 
@@ -86,6 +87,15 @@ class ImageFeatures:
     def views(self, voxel_size: float, depth_min: float, depth_max: float) -> FrameViews:
         """An empty :class:`FrameViews` of these features on a reconstruction's grid and depth range."""
         return FrameViews(self, voxel_size, depth_min, depth_max)
+
+    @torch.no_grad()
+    def probabilities_at(self, color: np.ndarray, pixels: Tensor) -> Tensor:
+        """float32 [P, num_classes] class probabilities at the flat pixels ``v * W + u`` (int64 [P],
+        ascending) of a uint8 [H, W, 3] frame, from their receptive field only (:func:`logits_at`)."""
+        image = torch.from_numpy(np.ascontiguousarray(color)).to(self.device).permute(2, 0, 1).float() / 255.0
+        mask = torch.zeros(image.shape[1] * image.shape[2], dtype=torch.bool, device=self.device)
+        mask[pixels] = True
+        return torch.softmax(logits_at(self.net, image, mask.reshape(image.shape[1:])).logits, 1)
 
     def scene_levels(self, sequence: FrameSequence, prefix: dict[float, int], grids: dict[float, np.ndarray],
                      voxel_size: float, depth_min: float, depth_max: float) -> dict[float, np.ndarray]:  # fmt: skip
@@ -184,23 +194,40 @@ class FrameViews:
         self.features = features
         self.voxel_size, self.depth_min, self.depth_max = float(voxel_size), float(depth_min), float(depth_max)
         self.aggregate = ViewAggregate(features.net.num_classes, features.device)
+        self.pixels = 0
 
     @property
     def nbytes(self) -> int:
         return self.aggregate.nbytes
 
     def add(self, colors: list[np.ndarray], depths: list[np.ndarray], poses: list[np.ndarray],
-            intrinsic: np.ndarray) -> Tensor:  # fmt: skip
+            intrinsic: np.ndarray, wanted: list[np.ndarray] | None = None) -> Tensor:  # fmt: skip
         """Add frames of one size (colour uint8 [H, W, 3], depth float [H, W] m, pose [4, 4]
-        camera-to-world; ``intrinsic`` [3, 3]) in one forward pass; the voxels they touched,
-        int32 [U, 3] on the CPU (in order of the frames; a voxel touched twice is listed twice)."""
-        probs = self.features.probabilities([np.ascontiguousarray(c) for c in colors])
-        touched = []
-        for depth, pose, p in zip(depths, poses, probs):
+        camera-to-world; ``intrinsic`` [3, 3]); the voxels they touched, int32 [U, 3] on the CPU
+        (in order of the frames; a voxel touched twice is listed twice).
+
+        wanted: None: every pixel (one forward pass for all frames); else per frame the voxels
+        (int [K, 3]) whose pixels count: only those pixels' outputs are computed
+        (:func:`~insconv.image.new_pixels.logits_at`, exact) and added. :attr:`pixels` counts
+        the pixels computed.
+        """
+        geometry = []
+        for depth, pose in zip(depths, poses):
             d = torch.from_numpy(np.asarray(depth, np.float32)).to(self.features.device)
-            pix, grid = backproject_pixels(d, intrinsic, pose, self.voxel_size, self.depth_min, self.depth_max)
-            if pix.numel():
-                touched.append(self.aggregate.add(grid, p.reshape(p.shape[0], -1)[:, pix].T).cpu())
+            geometry.append(backproject_pixels(d, intrinsic, pose, self.voxel_size, self.depth_min, self.depth_max))
+        if wanted is None:
+            probs = self.features.probabilities([np.ascontiguousarray(c) for c in colors])
+            values = [p.reshape(p.shape[0], -1)[:, pix].T for p, (pix, _) in zip(probs, geometry)]
+            self.pixels = int(probs[0, 0].numel()) * len(colors)
+        else:
+            values, self.pixels = [], 0
+            for i, (color, want) in enumerate(zip(colors, wanted)):
+                pix, grid = geometry[i]
+                keep = torch.isin(voxel_keys(grid), voxel_keys(torch.as_tensor(want).to(grid.device)))
+                geometry[i] = (pix[keep], grid[keep])
+                values.append(self.features.probabilities_at(color, pix[keep]))
+                self.pixels += int(keep.sum())
+        touched = [self.aggregate.add(grid, v).cpu() for (pix, grid), v in zip(geometry, values) if pix.numel()]
         return torch.cat(touched) if touched else torch.zeros(0, 3, dtype=torch.int32)
 
     def query(self, grid: Tensor) -> Tensor:

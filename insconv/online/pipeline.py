@@ -43,6 +43,7 @@ from insconv.data.recon.tsdf import (
     check_frame_input,
 )
 from insconv.data.train.groups import change_set_channels
+from insconv.image.projection import voxel_keys
 from insconv.image.scene_features import ImageFeatures
 from insconv.incremental.growth import GrowBuffer
 from insconv.metrics.approx_error import approx_error
@@ -54,11 +55,14 @@ from insconv.online.selection import DEFAULT_THETA
 from insconv.online.semantic_fusion import SemanticFusion
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, take
 from insconv.online.voxels import VoxelScene, row_buffer
-from insconv.sparse.coords import pack_keys
 
 STAGES = ("tsdf", "image2d", "selection", "network", "refresh", "clustering", "fusion", "semantic")
 JOINT_STAGES = tuple(s for s in STAGES if s != "tsdf")
 """Stages of a frame's joint (semantic + instance) time: all but the TSDF."""
+
+
+IMAGE2D_PIXELS = ("all", "new")
+"""Which pixels of a frame the 2D network serves (:attr:`PipelineConfig.image2d_pixels`)."""
 
 
 def method_label(method: str, uncertainty: bool) -> str:
@@ -84,6 +88,9 @@ class PipelineConfig:
     instance-majority semantic labels.
     image2d_threshold: with the ``image2d`` input, the largest change of a voxel's mean class
     probability (since its image features were last set) that does not make it a changed voxel.
+    image2d_pixels: ``all``: the 2D network runs on the whole frame and every pixel joins the
+    aggregates; ``new``: only pixels whose voxel the frame's TSDF change set adds or changes
+    (their outputs computed exactly on their receptive field, the SCN idea).
     drift_every: measure the error against a full forward every k processed frames
     (0 = only around refreshes). drift_around_refresh: measure just before and just after
     each refresh. keep_features: keep each voxel's latest last-layer features / logits
@@ -103,6 +110,7 @@ class PipelineConfig:
     block_size: int = 16
     force_majority: bool = True
     image2d_threshold: float = 0.05
+    image2d_pixels: str = "all"
     drift_every: int = 0
     drift_around_refresh: bool = True
     keep_features: bool = False
@@ -111,6 +119,8 @@ class PipelineConfig:
         self.selection()  # refuses an unknown method or block size
         if not 0.0 <= self.theta <= 1.0:
             raise ValueError(f"theta must lie in [0, 1], got {self.theta}")
+        if self.image2d_pixels not in IMAGE2D_PIXELS:
+            raise ValueError(f"image2d_pixels must be one of {IMAGE2D_PIXELS}, got {self.image2d_pixels!r}")
         if self.refresh_every < 0 or self.drift_every < 0 or self.context_radius < 0:
             raise ValueError("refresh_every, drift_every and context_radius must be >= 0")
         if self.coarse_every < 1 or (self.coarse_from is not None and self.coarse_from < 1):
@@ -135,7 +145,7 @@ class PipelineConfig:
 
 @dataclass
 class FrameRecord:
-    """What one processed frame did (all counts are voxels)."""
+    """What one processed frame did (counts are voxels; ``image2d_pixels``: pixels the 2D network computed)."""
 
     index: int
     timings: dict[str, float] = field(default_factory=dict)
@@ -148,6 +158,7 @@ class FrameRecord:
     num_dropped: int = 0
     num_updated: int = 0
     num_instances: int = 0
+    image2d_pixels: int = 0
     refreshed: bool = False
     drift: dict[str, dict[str, float]] = field(default_factory=dict)
 
@@ -338,18 +349,17 @@ class OnlinePipeline:
         touched = None
         if self.image2d is not None:
             with timer("image2d"):
-                touched = self._add_view(color, depth, intrinsic, pose)
-        return self.process_changes(cs, intrinsic, pose, depth.shape[:2], index, timer, touched)
-
-    def _add_view(self, color: np.ndarray, depth: np.ndarray, intrinsic: np.ndarray, pose: np.ndarray) -> Tensor:
-        """Add the frame's class probabilities to the voxels' aggregates; the voxels it touched, int32 [U, 3]."""
-        return self._views.add([color], [depth], [pose], intrinsic)
+                wanted = [cs.grid] if self.config.image2d_pixels == "new" else None
+                touched = self._views.add([color], [depth], [pose], intrinsic, wanted)
+        rec = self.process_changes(cs, intrinsic, pose, depth.shape[:2], index, timer, touched)
+        rec.image2d_pixels = 0 if self._views is None else self._views.pixels
+        return rec
 
     def _image_changes(self, rows: Tensor, touched: Tensor) -> Tensor:
         """Set the image features of the change set's ``rows`` and of the scene's voxels among
         ``touched`` whose aggregate moved beyond ``image2d_threshold``; the change set's rows
         followed by those other changed rows."""
-        seen = self.scene.rows_of(pack_keys(torch.nn.functional.pad(touched.to(torch.int64), (1, 0))))
+        seen = self.scene.rows_of(voxel_keys(touched))
         extra = seen[seen >= 0]
         candidates = torch.unique(torch.cat([rows, extra]))
         if candidates.numel() == 0:

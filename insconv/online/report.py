@@ -211,8 +211,10 @@ DRIFT_HEADERS = ["method", "scene", "frame", "when", "MSE all (1e-3)", "MSE upda
 
 
 FRAME_COLUMNS = ("method", "scene", "frame", "voxels", "changed", "new", "points", "added", "context",
-                 "dropped", "updated", "instances", "refreshed", *(f"{s}_ms" for s in STAGES), "total_ms")
-"""Columns of ``frames.csv``: counts in voxels (``points``: the network's input), times in ms."""
+                 "dropped", "updated", "instances", "image2d_pixels", "refreshed", *(f"{s}_ms" for s in STAGES),
+                 "total_ms")  # fmt: skip
+"""Columns of ``frames.csv``: counts in voxels (``points``: the network's input; ``image2d_pixels``:
+pixels the 2D network computed), times in ms."""
 
 
 def write_frame_table(runs: Mapping[str, Any], path: Path) -> None:
@@ -225,8 +227,8 @@ def write_frame_table(runs: Mapping[str, Any], path: Path) -> None:
                 for r in seq.records:
                     w.writerow([label, seq.name, r.index, r.num_voxels, r.num_changed, r.num_new, r.num_input,
                                 r.num_added, r.num_context, r.num_dropped, r.num_updated, r.num_instances,
-                                int(r.refreshed), *(f"{1e3 * r.timings.get(s, 0.0):.3f}" for s in STAGES),
-                                f"{1e3 * r.total_time:.3f}"])
+                                r.image2d_pixels, int(r.refreshed),
+                                *(f"{1e3 * r.timings.get(s, 0.0):.3f}" for s in STAGES), f"{1e3 * r.total_time:.3f}"])
 
 
 def write_run_report(runs: Mapping[str, Any], out_dir: Path, config: Mapping[str, Any] | None = None,

@@ -33,11 +33,25 @@ def test_logits_equal_the_dense_run_at_the_wanted_pixels(depth):
     with torch.no_grad():
         dense = net(image[None])[0]
     for name, mask in _masks(61, 83).items():
-        run = logits_at(net, image, mask)
+        run = logits_at(net, image, mask, dense_above=1.0)
         assert run.pixels.tolist() == torch.nonzero(mask.reshape(-1)).squeeze(1).tolist(), name
         assert torch.allclose(run.logits, dense[:, mask].T, atol=1e-5), name
-        assert 0 < run.work_fraction <= 1.0
-    assert logits_at(net, image, _masks(61, 83)["band"]).work_fraction < 0.6  # a band of a tenth of the width
+        assert 0 < run.needed_fraction <= run.work_fraction <= 1.0 and not run.dense
+        assert all(n <= p for n, p in zip(run.needed, run.positions)), name
+    assert logits_at(net, image, _masks(61, 83)["band"], dense_above=1.0).work_fraction < 0.6  # a tenth of the width
+    full = logits_at(net, torch.rand(3, 64, 96), torch.ones(64, 96, dtype=torch.bool), dense_above=1.0)
+    assert full.needed == full.dense_positions  # (a size of a multiple of the stride: no padding)
+
+
+def test_the_dense_run_serves_masks_whose_boxes_cost_more():
+    """Above ``dense_above`` of the dense work the dense run computes the wanted pixels: the same logits."""
+    net = _net(2)
+    image = torch.rand(3, 61, 83)
+    corners = _masks(61, 83)["corners"]
+    boxed, dense = logits_at(net, image, corners, dense_above=1.0), logits_at(net, image, corners)
+    assert not boxed.dense and dense.dense and dense.work_fraction == 1.0
+    assert dense.needed == boxed.needed and dense.needed_fraction < 0.5  # two corners need little, their box all
+    assert torch.allclose(dense.logits, boxed.logits, atol=1e-5)
 
 
 def test_no_pixels_no_work_and_training_mode_is_refused():

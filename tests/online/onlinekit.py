@@ -28,6 +28,24 @@ def tiny_model(seed: int = 0) -> InsConvNet:
     return InsConvNet(in_channels=3, m=4, levels=3, reps=1, embed_dim=4)
 
 
+def write_image2d_artifact(path: Path, seed: int = 0) -> Path:
+    """An exported artifact of a random network with the image2d input (colour + image features),
+    carrying a random 2D network (tag ``abc123``, fill radius 1)."""
+    from insconv.data.scene import IMAGE2D_CHANNELS
+    from insconv.image import ImageSegNet
+    from insconv.image.scene_features import ImageFeatures
+    from insconv.incremental.artifact import write_artifact
+
+    torch.manual_seed(seed)
+    image = ImageSegNet(width=4, depth=2).eval()
+    path.mkdir(parents=True)
+    record = ImageFeatures(image, "abc123", fill_radius=1).record()
+    write_artifact(path, InsConvNet(in_channels=3 + IMAGE2D_CHANNELS, m=4, levels=3, reps=1, embed_dim=4), {},
+                   {"mode": "ins_np", "up_rule": "restrict"},
+                   inputs={"features": ["color", "image2d"], "image2d": record}, image2d=image)  # fmt: skip
+    return path
+
+
 def tiny_recon(**kw) -> ReconstructionConfig:
     return ReconstructionConfig(voxel_size=VOXEL, **kw)
 

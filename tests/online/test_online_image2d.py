@@ -6,12 +6,14 @@ import pytest
 import torch
 from online.onlinekit import tiny_clusterer, tiny_input, tiny_recon
 
+from insconv.data.recon.tsdf import TSDFReconstructor
 from insconv.data.scene import IMAGE2D_CHANNELS
 from insconv.image import ImageSegNet, ViewAggregate, backproject_pixels
 from insconv.image.scene_features import ImageFeatures
 from insconv.models import InsConvNet
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, incremental_from_model
+from insconv.sparse.coords import pack_grid
 
 FEATURES = ("color", "image2d")
 
@@ -34,13 +36,13 @@ def _image_features() -> ImageFeatures:
     return ImageFeatures(net, "test")
 
 
-def _pipeline(method: str, threshold: float) -> OnlinePipeline:
+def _pipeline(method: str, threshold: float, pixels: str = "all") -> OnlinePipeline:
     torch.manual_seed(0)
     model = InsConvNet(in_channels=3 + IMAGE2D_CHANNELS, m=4, levels=3, reps=1, embed_dim=4)
     plain = PlainNetwork(model)
     net = plain if method == "full" else IncrementalNetwork(incremental_from_model(model, method), reference=plain)
     cfg = PipelineConfig(method=method, uncertainty=False, coarse_from=None, image2d_threshold=threshold,
-                         refresh_every=0)  # fmt: skip
+                         refresh_every=0, image2d_pixels=pixels)  # fmt: skip
     return OnlinePipeline(cfg, net, tiny_recon(), clusterer=tiny_clusterer(), feature_names=FEATURES,
                           image2d=_image_features())  # fmt: skip
 
@@ -55,14 +57,30 @@ def _run(pipe, seq):
     return recs
 
 
-def _aggregate(seq, feats: ImageFeatures) -> ViewAggregate:
+def _aggregate(seq, feats: ImageFeatures, new_only: bool = False) -> ViewAggregate:
+    """The dense 2D run's probabilities of every frame's pixels (``new_only``: of the pixels whose
+    voxel the frame's TSDF change set holds) aggregated directly."""
     agg = ViewAggregate(feats.net.num_classes)
+    recon = TSDFReconstructor(tiny_recon())
     for i in range(len(seq.frames)):
         fr = seq.frames.frame(i)
         p = feats.probabilities([fr.color])[0]
         pix, grid = backproject_pixels(fr.depth, seq.frames.intrinsic, seq.frames.pose(i), tiny_recon().voxel_size)
+        cs = recon.integrate(fr.depth, fr.color, seq.frames.intrinsic, seq.frames.pose(i))
+        if new_only:
+            keep = torch.from_numpy(np.isin(pack_grid(grid.numpy()), pack_grid(cs.grid)))
+            pix, grid = pix[keep], grid[keep]
         agg.add(grid, p.reshape(p.shape[0], -1)[:, pix].T)
     return agg
+
+
+def _assert_a_full_forward(pipe: OnlinePipeline) -> None:
+    """The incremental network's outputs equal a full forward of the scene's current features."""
+    est = pipe.network.estimate()
+    full, order = pipe.reference.forward(pipe.scene.coords(), pipe.scene.features())
+    pos = torch.empty_like(order)
+    pos[order] = torch.arange(order.numel())
+    assert torch.allclose(est.logits, full.logits[pos[pipe.scene.rows_of_coords(est.coords)]], atol=1e-4)
 
 
 def test_with_threshold_zero_every_voxel_holds_its_final_aggregate(seq):
@@ -81,13 +99,22 @@ def test_moved_aggregates_enter_the_change_set_and_exact_stays_a_full_forward(se
     final = _aggregate(seq, lazy.image2d).query(torch.from_numpy(lazy.scene.grid)).numpy()
     c = IMAGE2D_CHANNELS // 2
     assert np.abs(lazy.scene.image2d[:, :c] - final[:, :c]).max() <= 0.2 + 1e-6  # stale by at most the threshold
-    # the incremental network's outputs equal a full forward of the scene's current features
-    est = eager.network.estimate()
-    full, order = eager.reference.forward(eager.scene.coords(), eager.scene.features())
-    rows = eager.scene.rows_of_coords(est.coords)
-    pos = torch.empty_like(order)
-    pos[order] = torch.arange(order.numel())
-    assert torch.allclose(est.logits, full.logits[pos[rows]], atol=1e-4)
+    _assert_a_full_forward(eager)
+
+
+def test_new_pixels_only_aggregate_the_pixels_of_new_and_changed_voxels(seq):
+    """image2d_pixels=new: the 2D network serves only the pixels whose voxel the frame's change set
+    holds, with the dense run's outputs there; the incremental network stays exact."""
+    pipe = _pipeline("exact", threshold=0.0, pixels="new")
+    recs = _run(pipe, seq)
+    want = _aggregate(seq, pipe.image2d, new_only=True).query(torch.from_numpy(pipe.scene.grid)).numpy()
+    np.testing.assert_allclose(pipe.scene.image2d, want, atol=1e-5)
+    h, w = seq.frames.frame(0).depth.shape
+    assert 0 < recs[0].image2d_pixels <= h * w and max(r.image2d_pixels for r in recs[1:]) < h * w
+    assert all(r.image2d_pixels == h * w for r in _run(_pipeline("exact", threshold=0.0), seq))
+    _assert_a_full_forward(pipe)
+    with pytest.raises(ValueError, match="image2d_pixels must be one of"):
+        PipelineConfig(image2d_pixels="some")
 
 
 def test_the_input_and_the_network_come_together(seq):

@@ -219,21 +219,11 @@ def test_the_image2d_input_runs_online_from_the_config(tmp_path):
 def test_an_artifact_with_the_image2d_input_brings_its_2d_network_online(tmp_path):
     """An exported artifact of a network with the image2d input: its recorded features and 2D
     network drive the pipeline without online.features / online.image2d."""
-    from insconv.image import ImageSegNet
-    from insconv.image.scene_features import ImageFeatures
-    from insconv.incremental.artifact import write_artifact
-    from insconv.models import InsConvNet
+    from online.onlinekit import write_image2d_artifact
 
     root, out = tmp_path / "ds", tmp_path / "out"
     write_tiny_dataset(root, n=3)
-    torch.manual_seed(0)
-    image = ImageSegNet(width=4, depth=2).eval()
-    art = tmp_path / "artifact"
-    art.mkdir()
-    record = ImageFeatures(image, "abc123", fill_radius=1).record()
-    write_artifact(art, InsConvNet(in_channels=44, m=4, levels=3, reps=1, embed_dim=4),
-                   {}, {"mode": "ins_np", "up_rule": "restrict"},
-                   inputs={"features": ["color", "image2d"], "image2d": record}, image2d=image)  # fmt: skip
+    art = write_image2d_artifact(tmp_path / "artifact")
     cfg = _cfg(root, out, ["ins_np+unc"], f"artifact={art}")
     pipe = pipeline_factory(cfg)(*parse_method("ins_np+unc"))
     assert pipe.scene.feature_names == ("color", "image2d") and pipe.image2d.tag == "abc123_fill1"
