@@ -7,6 +7,7 @@ after the other on the same frames in one process.
 
     .venv/bin/python bench/image2d_online.py --artifact artifacts/img3d_s42          # val rooms, 120 frames each
     .venv/bin/python bench/image2d_online.py --artifact <dir> --scenes scene0024_00 --frames 40
+    .venv/bin/python bench/image2d_online.py --artifact <dir> --sparse <sparse 2D ckpt>   # + SCN's sparse form
 """
 
 from __future__ import annotations
@@ -22,18 +23,23 @@ import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 
+from insconv.incremental.artifact import read_inputs
 from insconv.tasks.online import run
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 MODES = ("all", "new")
 
 
-def _run_mode(a: argparse.Namespace, mode: str, out: Path) -> tuple[dict, np.ndarray]:
-    """(summary of the method, image2d_pixels per frame)."""
+def _run_mode(a: argparse.Namespace, mode: str, out: Path, image2d: Path | None = None) -> tuple[dict, np.ndarray]:
+    """(summary of the method, image2d_pixels per frame); ``image2d``: another 2D checkpoint than the artifact's."""
     overrides = [f"artifact={a.artifact}", f"data.root={a.root}", f"data.split={a.split}",
                  f"data.max_frames={a.frames}", f"online.methods=[{a.method}]", f"out_dir={out}",
                  f"online.pipeline.image2d_pixels={mode}", f"threads={a.threads}", "online.outputs.ply=false",
                  "online.outputs.progress=false"]
+    if image2d is not None:  # the artifact's projection settings with the other network
+        rec = read_inputs(a.artifact)[0]["image2d"]
+        overrides.append(f"online.image2d={{_target_:insconv.lit.checkpoint.image_features,checkpoint:'{image2d}',"
+                         f"fill_radius:{rec['fill_radius']},frame_step:{rec['frame_step']}}}")
     if a.scenes:
         overrides.append(f"data.scenes=[{','.join(a.scenes)}]")
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
@@ -53,12 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=120, help="first frames of each scene (%(default)s)")
     p.add_argument("--method", default="ins_np+unc", help="(%(default)s)")
     p.add_argument("--threads", type=int, default=1, help="(%(default)s)")
+    p.add_argument("--sparse", type=Path, default=None, help="also new pixels through this sparse 2D network "
+                   "(experiment=image2d_sparse) in place of the artifact's")  # fmt: skip
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for mode in MODES:
             rows[mode] = _run_mode(a, mode, Path(tmp) / mode)
+        if a.sparse is not None:
+            rows["new, sparse form"] = _run_mode(a, "new", Path(tmp) / "sparse", a.sparse)
     frame_pixels = rows["all"][1]  # the dense mode computes every pixel of every frame
     print(f"{a.artifact}, {a.split} {'/'.join(a.scenes) if a.scenes else 'split'}, first {a.frames} frames, "
           f"{a.method}, {a.threads} thread(s), {platform.processor() or platform.machine()}\n")  # fmt: skip
@@ -69,8 +79,9 @@ def main(argv: list[str] | None = None) -> int:
         t, m = s["timing"], s["metrics"]
         print(f"| {mode} | {100 * frac.mean():.1f} / {100 * np.median(frac):.1f} % | {t['stages_ms']['image2d']:.1f} | "
               f"{t['total_ms']:.1f} | {t['fps']:.2f} | {m['miou']:.1f} | {m['ap50']:.1f} |")  # fmt: skip
-    ratio = rows["new"][0]["timing"]["stages_ms"]["image2d"] / rows["all"][0]["timing"]["stages_ms"]["image2d"]
-    print(f"\n2D stage, new / all: {ratio:.2f}")
+    base = rows["all"][0]["timing"]["stages_ms"]["image2d"]
+    print("\n2D stage against all: " + ", ".join(f"{mode} {s['timing']['stages_ms']['image2d'] / base:.2f}"
+                                                 for mode, (s, _) in rows.items() if mode != "all"))  # fmt: skip
     return 0
 
 

@@ -152,9 +152,40 @@ def test_image2d_online_runs(tmp_path):
     root = tmp_path / "ds"
     write_tiny_dataset(root, n=4)
     art = write_image2d_artifact(tmp_path / "artifact")
+    sparse = _sparse_checkpoint(tmp_path / "sparse.pt")
     res = subprocess.run([sys.executable, str(BENCH / "image2d_online.py"), "--artifact", str(art), "--root",
-                          str(root), "--frames", "4"], capture_output=True, text=True, timeout=300,
-                         cwd=tmp_path)  # fmt: skip
+                          str(root), "--frames", "4", "--sparse", str(sparse)], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     assert "| all | 100.0 / 100.0 % |" in res.stdout and "| new |" in res.stdout, res.stdout
-    assert "2D stage, new / all:" in res.stdout
+    assert "| new, sparse form |" in res.stdout
+    assert "2D stage against all: new " in res.stdout
+
+
+def _sparse_checkpoint(path):
+    import torch
+
+    from insconv.image.sparse_network import SparsePixelNet
+
+    torch.save(SparsePixelNet(width=4, depth=2).state_dict(), path)
+    return path
+
+
+def test_image2d_sparse_runs(tmp_path):
+    """The sparse form against the dense network on a tiny scan's new pixels: one row each."""
+    import torch
+    from online.onlinekit import write_tiny_dataset
+
+    from insconv.image import ImageSegNet
+
+    root = tmp_path / "ds"
+    write_tiny_dataset(root, n=4)
+    dense = tmp_path / "dense.pt"
+    torch.save(ImageSegNet(width=4, depth=2).state_dict(), dense)
+    res = subprocess.run([sys.executable, str(BENCH / "image2d_sparse.py"), "--dense", str(dense), "--sparse",
+                          str(_sparse_checkpoint(tmp_path / "sparse.pt")), "--root", str(root), "--frame-step", "1",
+                          "--voxel-size", "0.1"], capture_output=True, text=True, timeout=300,
+                         cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    for row in ("| dense, whole frame | all |", "| exact new-pixel form | new |", "| sparse form | new |"):
+        assert row in res.stdout, res.stdout

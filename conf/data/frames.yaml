@@ -26,3 +26,5 @@ seed: ${seed}
 max_scenes: null
 synthetic: null           # SyntheticConfig fields of the set to build (null: 24 train / 6 val, 5 cm)
 build_workers: 2
+pixel_masks: null         # the pixels each frame brings new (the sparse 2D network's training sets): see
+                          # conf/experiment/image2d_sparse.yaml

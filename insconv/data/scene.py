@@ -7,6 +7,7 @@ Camera poses are 4x4 camera-to-world in the OpenCV convention (x right, y down, 
 
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields, replace
@@ -226,6 +227,16 @@ class FrameSequence(ABC):
     def frame_id(self, i: int) -> int:
         """The file id of frame ``i`` (its number in the source; ``i`` unless subsampled)."""
         return self._index(i)
+
+    def read(self, i: int) -> tuple[np.ndarray, Frame] | None:
+        """(pose, frame) of frame ``i``, or None after a :class:`SkippedFrameWarning` naming it when
+        either cannot be read."""
+        try:
+            return self.pose(i), self.frame(i)
+        except (ValueError, OSError) as e:
+            warnings.warn(f"skipping {frame_label(self.name, i, self.frame_id(i))}: {e}", SkippedFrameWarning,
+                          stacklevel=3)  # fmt: skip
+            return None
 
     def _index(self, i: int) -> int:
         n = len(self)

@@ -8,7 +8,6 @@ Written into the scene cache beside each level's voxels (:func:`insconv.data.cac
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -19,10 +18,11 @@ from tqdm import tqdm
 
 from insconv.data.cache import CacheParams, SceneCache, level_tag, write_image_features
 from insconv.data.datasets.scannet import scan_frames
-from insconv.data.scene import IMAGE2D_CHANNELS, FrameSequence, SkippedFrameWarning, frame_label
+from insconv.data.scene import IMAGE2D_CHANNELS, FrameSequence
 from insconv.image.network import IMAGE_NET_KEYS, ImageSegNet
 from insconv.image.new_pixels import logits_at
 from insconv.image.projection import ViewAggregate, backproject_pixels, voxel_keys
+from insconv.image.sparse_network import IMAGE_NETWORKS, SparsePixelNet, network_kind
 from insconv.incremental.artifact import FILES, ArtifactError, check_positive_ints, check_state_dict, read_inputs
 
 
@@ -30,7 +30,9 @@ class ImageFeatures:
     """Computes and caches the image features of a 2D network.
 
     Args:
-        net: the trained 2D network (its ``num_classes`` must give ``IMAGE2D_CHANNELS``).
+        net: the trained 2D network (its ``num_classes`` must give ``IMAGE2D_CHANNELS``): dense
+            (:class:`ImageSegNet`) or SCN's sparse form (:class:`SparsePixelNet`: a frame's pixels
+            are one pixel set; on part of a frame it sees only that part).
         checkpoint_tag: short name of its checkpoint.
         frame_step: use every k-th frame of the reconstruction's frames.
         fill_radius: a voxel no pixel hit takes the aggregate of the hit voxels within this many
@@ -42,7 +44,7 @@ class ImageFeatures:
         checkpoint: the file the network came from (recorded, not read).
     """
 
-    def __init__(self, net: ImageSegNet, checkpoint_tag: str, frame_step: int = 1, batch_size: int = 8,
+    def __init__(self, net: ImageSegNet | SparsePixelNet, checkpoint_tag: str, frame_step: int = 1, batch_size: int = 8,
                  device: str = "cpu", fill_radius: int = 0, checkpoint: str | None = None) -> None:  # fmt: skip
         if 2 * net.num_classes + 1 != IMAGE2D_CHANNELS:
             raise ValueError(f"2D network {checkpoint_tag}: {net.num_classes} classes, but the 3D input needs "
@@ -50,6 +52,7 @@ class ImageFeatures:
         if frame_step < 1 or batch_size < 1 or fill_radius < 0:
             raise ValueError("image2d: frame_step and batch_size must be >= 1, fill_radius >= 0")
         self.device = torch.device(device)
+        self.kind = network_kind(net)
         self.net = net.to(self.device).eval()
         self.frame_step, self.batch_size, self.fill_radius = int(frame_step), int(batch_size), int(fill_radius)
         self.checkpoint_tag, self.checkpoint = str(checkpoint_tag), checkpoint
@@ -58,8 +61,9 @@ class ImageFeatures:
 
     def record(self) -> dict:
         """What a 3D network trained or exported with these features records of them (plain JSON
-        values: ``network`` config, ``checkpoint_tag``, ``checkpoint``, ``frame_step``, ``fill_radius``)."""
-        return {"network": dict(self.net.config), "checkpoint_tag": self.checkpoint_tag,
+        values: ``network`` config, ``kind``, ``checkpoint_tag``, ``checkpoint``, ``frame_step``,
+        ``fill_radius``)."""
+        return {"network": dict(self.net.config), "kind": self.kind, "checkpoint_tag": self.checkpoint_tag,
                 "checkpoint": self.checkpoint, "frame_step": self.frame_step, "fill_radius": self.fill_radius}
 
     @classmethod
@@ -69,7 +73,11 @@ class ImageFeatures:
         naming ``where`` for a record or state dict that does not fit)."""
         if not isinstance(record, dict):
             raise ArtifactError(f"{where}: the image2d record must be a mapping, got {type(record).__name__}")
-        net = ImageSegNet(**check_positive_ints(record.get("network"), IMAGE_NET_KEYS, where, "image2d network"))
+        kind = record.get("kind", "dense")
+        if kind not in IMAGE_NETWORKS:
+            raise ArtifactError(f"{where}: image2d network kind {kind!r} not one of {sorted(IMAGE_NETWORKS)}")
+        net = IMAGE_NETWORKS[kind](**check_positive_ints(record.get("network"), IMAGE_NET_KEYS, where,
+                                                         "image2d network"))  # fmt: skip
         check_state_dict(net, state, where)
         net.load_state_dict(state)
         try:
@@ -82,7 +90,11 @@ class ImageFeatures:
     def probabilities(self, colors: list[np.ndarray]) -> torch.Tensor:
         """float32 [B, num_classes, H, W] class probabilities of uint8 [H, W, 3] frames of one size."""
         x = torch.from_numpy(np.stack(colors)).to(self.device).permute(0, 3, 1, 2).float() / 255.0
-        return torch.softmax(self.net(x), 1)
+        if self.kind == "dense":
+            return torch.softmax(self.net(x), 1)
+        b, _, h, w = x.shape
+        logits = self.net.image_logits(x, torch.ones(b, h, w, dtype=torch.bool, device=self.device))
+        return torch.softmax(logits, 1).reshape(b, h, w, -1).permute(0, 3, 1, 2)
 
     def views(self, voxel_size: float, depth_min: float, depth_max: float) -> FrameViews:
         """An empty :class:`FrameViews` of these features on a reconstruction's grid and depth range."""
@@ -91,11 +103,17 @@ class ImageFeatures:
     @torch.no_grad()
     def probabilities_at(self, color: np.ndarray, pixels: Tensor) -> Tensor:
         """float32 [P, num_classes] class probabilities at the flat pixels ``v * W + u`` (int64 [P],
-        ascending) of a uint8 [H, W, 3] frame, from their receptive field only (:func:`logits_at`)."""
+        ascending) of a uint8 [H, W, 3] frame: the dense network's there, from their receptive field
+        only (:func:`logits_at`), or the sparse form's of those pixels as one set."""
         image = torch.from_numpy(np.ascontiguousarray(color)).to(self.device).permute(2, 0, 1).float() / 255.0
         mask = torch.zeros(image.shape[1] * image.shape[2], dtype=torch.bool, device=self.device)
         mask[pixels] = True
-        return torch.softmax(logits_at(self.net, image, mask.reshape(image.shape[1:])).logits, 1)
+        mask = mask.reshape(image.shape[1:])
+        if self.kind == "dense":
+            return torch.softmax(logits_at(self.net, image, mask).logits, 1)
+        if not bool(mask.any()):
+            return image.new_zeros(0, self.net.num_classes)
+        return torch.softmax(self.net.image_logits(image[None], mask[None]), 1)
 
     def scene_levels(self, sequence: FrameSequence, prefix: dict[float, int], grids: dict[float, np.ndarray],
                      voxel_size: float, depth_min: float, depth_max: float) -> dict[float, np.ndarray]:  # fmt: skip
@@ -128,12 +146,10 @@ class ImageFeatures:
             if any(n <= i for n in at):  # a prefix ends before this frame: aggregate what came before
                 flush()
                 query(i)
-            try:
-                pose, fr = sequence.pose(i), sequence.frame(i)
-            except (ValueError, OSError) as e:
-                warnings.warn(f"skipping {frame_label(sequence.name, i, sequence.frame_id(i))}: {e}",
-                              SkippedFrameWarning, stacklevel=2)  # fmt: skip
+            item = sequence.read(i)
+            if item is None:
                 continue
+            pose, fr = item
             pending.append((fr.color, fr.depth, pose))
             if len(pending) == self.batch_size:
                 flush()

@@ -18,10 +18,11 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_file
+from torch import nn
 
-from insconv.image import ImageSegNet
 from insconv.image.network import IMAGE_NET_KEYS
 from insconv.image.scene_features import ImageFeatures
+from insconv.image.sparse_network import IMAGE_NETWORKS
 from insconv.incremental.artifact import ArtifactError, check_model_config, check_state_dict
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
 
@@ -116,20 +117,25 @@ def read_network(
     return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg, "hyper_parameters": hparams}
 
 
-def infer_image_config(state: dict[str, torch.Tensor]) -> dict[str, int] | None:
-    """ImageSegNet arguments from the keys and shapes of its state dict (None if not one)."""
-    try:
-        first, head = state["down.0.0.0.weight"], state["head.weight"]
-    except KeyError:
-        return None
+def infer_image_config(state: dict[str, torch.Tensor]) -> tuple[str, dict[str, int]] | None:
+    """(kind, arguments) of a 2D network (:data:`insconv.image.sparse_network.IMAGE_NETWORKS`) from the
+    keys and shapes of its state dict (None if not one)."""
     depth = len({m.group(1) for k in state if (m := re.match(r"down\.(\d+)\.", k))})
-    return {"in_channels": int(first.shape[1]), "num_classes": int(head.shape[0]), "width": int(first.shape[0]),
-            "depth": depth}
+    if "down.0.0.0.weight" in state and "head.weight" in state:  # ImageSegNet: conv [out, in, 3, 3]
+        first, classes = state["down.0.0.0.weight"], state["head.weight"].shape[0]
+        kind, cin, width = "dense", first.shape[1], first.shape[0]
+    elif "down.0.0.conv.weight" in state and "head.linear.weight" in state:  # SparsePixelNet: [8, in, out]
+        first, classes = state["down.0.0.conv.weight"], state["head.linear.weight"].shape[0]
+        kind, cin, width = "sparse", first.shape[1], first.shape[2]
+    else:
+        return None
+    return kind, {"in_channels": int(cin), "num_classes": int(classes), "width": int(width), "depth": depth}
 
 
-def read_image_network(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[ImageSegNet, dict]:
-    """The 2D network of a training checkpoint of :class:`insconv.lit.image_module.ImageSegLitModule` or of
-    a state dict (eval mode), and its record (``checkpoint``, ``kind``, ``config``, ``sha1``: of the file).
+def read_image_network(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
+    """The 2D network (dense or sparse) of a training checkpoint of
+    :class:`insconv.lit.image_module.ImageSegLitModule` or of a state dict (eval mode), and its record
+    (``checkpoint``, ``kind``, ``network``: dense | sparse, ``config``, ``sha1``: of the file).
     Raises :class:`CheckpointError`."""
     p = Path(path)
     if not p.is_file():
@@ -137,16 +143,18 @@ def read_image_network(path: str | Path, map_location: str | torch.device = "cpu
     state, hparams, kind = _read_state(p, "net.", map_location)
     inferred = infer_image_config(state)
     if inferred is None:
-        raise CheckpointError(f"{p}: not an ImageSegNet state dict (no down.0 / head weights); is it a checkpoint "
+        raise CheckpointError(f"{p}: not a 2D network state dict (no down.0 / head weights); is it a checkpoint "
                               "of the 3D network? (train the 2D one with experiment=image2d)")  # fmt: skip
-    cfg = {**inferred, **{k: int(hparams[k]) for k in IMAGE_NET_KEYS if hparams.get(k) is not None}}
-    net = ImageSegNet(**cfg)
+    network, cfg = inferred
+    cfg = {**cfg, **{k: int(hparams[k]) for k in IMAGE_NET_KEYS if hparams.get(k) is not None}}
+    net = IMAGE_NETWORKS[network](**cfg)
     try:
         net.load_state_dict(state)
     except RuntimeError as e:
-        raise CheckpointError(f"{p}: weights do not fit ImageSegNet{cfg} ({e})") from e
+        raise CheckpointError(f"{p}: weights do not fit {type(net).__name__}{cfg} ({e})") from e
     digest = hashlib.sha1(p.read_bytes()).hexdigest()
-    return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "config": cfg, "sha1": digest}
+    return net.eval(), {"checkpoint": str(p.resolve()), "kind": kind, "network": network, "config": cfg,
+                        "sha1": digest}  # fmt: skip
 
 
 def image_features(checkpoint: str | None, frame_step: int = 1, batch_size: int = 8, device: str = "cpu",

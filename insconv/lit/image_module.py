@@ -1,7 +1,9 @@
-"""LightningModule of the 2D network: :class:`insconv.image.ImageSegNet` trained with per-pixel
-(class-balanced) cross-entropy on labelled frames (:class:`insconv.data.train.frames.FrameBatch`);
-training mIoU of the augmented crops, validation mIoU / mAcc / oAcc and per-class IoU of whole
-frames. Constructor arguments are plain primitives, as for :class:`insconv.lit.module.InsConvLitModule`.
+"""LightningModule of the 2D network: :class:`insconv.image.ImageSegNet` (or its sparse form on the
+pixels each frame brings new) trained with per-pixel (class-balanced) cross-entropy on labelled
+frames (:class:`insconv.data.train.frames.FrameBatch`); training mIoU of the augmented crops,
+validation mIoU / mAcc / oAcc and per-class IoU of whole frames (of their new pixels for the
+sparse form). Constructor arguments are plain primitives, as for
+:class:`insconv.lit.module.InsConvLitModule`.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from torchmetrics import MeanMetric
 
 from insconv.data.labels import IGNORE_INDEX, NUM_CLASSES
 from insconv.data.train.frames import FrameBatch
-from insconv.image import ImageSegNet
+from insconv.image.sparse_network import IMAGE_NETWORKS
 from insconv.lit.common import configure_optimizers, finite, plain_spec, resolve_class_names, semantic_log
 from insconv.losses.semantic import balanced_class_weights, semantic_loss
 from insconv.metrics import SemanticMetrics
@@ -32,6 +34,9 @@ class ImageSegLitModule(LightningModule):
 
     Args:
         in_channels, num_classes, width, depth: the network (see ImageSegNet).
+        network: ``dense`` (:class:`ImageSegNet`, whole frames) or ``sparse``
+            (:class:`~insconv.image.sparse_network.SparsePixelNet`, SCN's sparse form: trained and
+            evaluated on the pixels each frame brings new, ``FrameBatch.mask``, from ``data.pixel_masks``).
         loss: ``class_balance`` (CE weights ``(median_f / f_c)^p`` from the training frames'
             pixel counts, 0: none) and / or fixed ``class_weights`` [C].
         optimizer, scheduler: specs as for :class:`insconv.lit.module.InsConvLitModule`.
@@ -49,8 +54,11 @@ class ImageSegLitModule(LightningModule):
         scheduler: dict | None = None,
         class_names: Sequence[str] | None = None,
         ignore_index: int = IGNORE_INDEX,
+        network: str = "dense",
     ) -> None:
         super().__init__()
+        if network not in IMAGE_NETWORKS:
+            raise ValueError(f"network: one of {sorted(IMAGE_NETWORKS)}, got {network!r}")
         loss = {k: v for k, v in (plain_spec(loss, "loss") or {}).items() if k != "_target_"}
         unknown = sorted(set(loss) - set(IMAGE_LOSS_KEYS))
         if unknown:
@@ -60,9 +68,9 @@ class ImageSegLitModule(LightningModule):
              "depth": int(depth), "loss": loss, "optimizer": plain_spec(optimizer, "optimizer"),
              "scheduler": plain_spec(scheduler, "scheduler"),
              "class_names": resolve_class_names(class_names, num_classes),
-             "ignore_index": int(ignore_index)}  # fmt: skip
+             "ignore_index": int(ignore_index), "network": network}  # fmt: skip
         )
-        self.net = ImageSegNet(int(in_channels), int(num_classes), int(width), int(depth))
+        self.net = IMAGE_NETWORKS[network](int(in_channels), int(num_classes), int(width), int(depth))
         self.class_balance = float(loss.get("class_balance", 0.0))
         weights = loss.get("class_weights")
         self.register_buffer("class_weights", None if weights is None else torch.tensor(weights, dtype=torch.float32),
@@ -82,18 +90,25 @@ class ImageSegLitModule(LightningModule):
             log.info("class-balanced cross-entropy (power %.2f): weights %s", self.class_balance,
                      " ".join(f"{v:.2f}" for v in w))  # fmt: skip
 
-    def forward(self, image: Tensor) -> Tensor:
-        return self.net(image)
+    def forward(self, batch: FrameBatch) -> tuple[Tensor, Tensor]:
+        """(logits float [P, num_classes], labels int64 [P]) of the pixels the network serves: every
+        pixel of the batch (dense), the masked ones (sparse)."""
+        if self.hparams.network == "dense":
+            logits = self.net(batch.image)
+            return logits.permute(0, 2, 3, 1).reshape(-1, logits.shape[1]), batch.semantic.reshape(-1)
+        if batch.mask is None:
+            raise ValueError("network: sparse is trained on the pixels each frame brings new: set data.pixel_masks")
+        return self.net.image_logits(batch.image, batch.mask), batch.semantic[batch.mask]
 
     def _loss(self, logits: Tensor, target: Tensor) -> Tensor:
-        c = logits.shape[1]
-        return semantic_loss(logits.permute(0, 2, 3, 1).reshape(-1, c), target.reshape(-1), self.class_weights,
-                             self.hparams.ignore_index)  # fmt: skip
+        return semantic_loss(logits, target, self.class_weights, self.hparams.ignore_index)
 
-    def training_step(self, batch: FrameBatch, batch_idx: int) -> Tensor:
-        logits = self(batch.image)
-        loss = self._loss(logits, batch.semantic)
-        self.train_metrics.update(logits.detach().argmax(1).reshape(-1), batch.semantic.reshape(-1))
+    def training_step(self, batch: FrameBatch, batch_idx: int) -> Tensor | None:
+        if batch.mask is not None and not bool(batch.mask.any()):
+            return None  # no new pixels in any crop: nothing to learn from
+        logits, target = self(batch)
+        loss = self._loss(logits, target)
+        self.train_metrics.update(logits.detach().argmax(1), target)
         self.log("train/semantic", loss, on_step=True, on_epoch=True, batch_size=len(batch))
         return loss
 
@@ -104,9 +119,11 @@ class ImageSegLitModule(LightningModule):
         self.train_metrics.reset()
 
     def validation_step(self, batch: FrameBatch, batch_idx: int) -> None:
-        logits = self(batch.image)
-        self.val_loss.update(self._loss(logits, batch.semantic), weight=len(batch))
-        self.val_metrics.update(logits.argmax(1).reshape(-1), batch.semantic.reshape(-1))
+        if batch.mask is not None and not bool(batch.mask.any()):
+            return
+        logits, target = self(batch)
+        self.val_loss.update(self._loss(logits, target), weight=len(batch))
+        self.val_metrics.update(logits.argmax(1), target)
 
     def on_validation_epoch_end(self) -> None:
         out = semantic_log(self.val_metrics.compute(), "val", self.hparams.class_names)

@@ -26,8 +26,9 @@ def test_items_are_the_frames_with_their_labels(scans):
     root, seqs = scans
     ds = FrameDataset([ScanNetDataset(root).frames("scene0000_00")], frame_step=2, train=False)
     assert len(ds) == 3
-    image, sem = ds[1]
+    image, sem, mask = ds[1]
     ref = seqs["scene0000_00"].frame(2)
+    assert mask is None  # no data.pixel_masks
     assert image.shape == (3, 60, 80) and image.dtype == torch.float32 and sem.shape == (60, 80)
     assert torch.equal(sem, torch.from_numpy(ref.semantic))
     # colour round-trips through JPEG: close to the rendered frame, in [0, 1]
@@ -61,7 +62,7 @@ def test_an_unreadable_frame_is_skipped_with_a_warning(scans, tmp_path):
     (copy / "color" / "1.jpg").write_bytes(b"not a jpeg")
     ds = FrameDataset([ScanNetDataset(tmp_path).frames("scene0000_00")], train=False)
     with pytest.warns(SkippedFrameWarning, match=r"scene0000_00 frame 1: .*1.jpg"):
-        image, sem = ds[1]
+        image, sem, _ = ds[1]
     assert float(image.abs().sum()) == 0 and bool((sem == -100).all())
 
 
@@ -72,7 +73,8 @@ def test_unlabelled_sequences_and_mixed_sizes_are_refused(scans, tmp_path):
     with pytest.raises(ValueError, match=r"without per-pixel labels .*scene0000_00"):
         FrameDataset([seq])
     with pytest.raises(ValueError, match=r"different sizes \[\(30, 40\), \(60, 80\)\]"):
-        collate_frames([(torch.zeros(3, 60, 80), torch.zeros(60, 80)), (torch.zeros(3, 30, 40), torch.zeros(30, 40))])
+        collate_frames([(torch.zeros(3, 60, 80), torch.zeros(60, 80), None),
+                        (torch.zeros(3, 30, 40), torch.zeros(30, 40), None)])
 
 
 def test_the_data_module_splits_counts_and_batches(scans):

@@ -88,7 +88,7 @@ def test_a_mismatched_network_or_config_is_refused(scans, tmp_path):
         ImageFeatures(ImageSegNet(num_classes=5, width=4, depth=2), "x")
     bad = tmp_path / "bad.pt"
     torch.save({"w": torch.zeros(2)}, bad)
-    with pytest.raises(CheckpointError, match="not an ImageSegNet state dict"):
+    with pytest.raises(CheckpointError, match="not a 2D network state dict"):
         read_image_network(bad)
     with pytest.raises(CheckpointError, match=r"data.image2d.checkpoint: not set; train the 2D network first"):
         image_features(None)

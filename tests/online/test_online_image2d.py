@@ -8,8 +8,9 @@ from online.onlinekit import tiny_clusterer, tiny_input, tiny_recon
 
 from insconv.data.recon.tsdf import TSDFReconstructor
 from insconv.data.scene import IMAGE2D_CHANNELS
-from insconv.image import ImageSegNet, ViewAggregate, backproject_pixels
+from insconv.image import ViewAggregate, backproject_pixels
 from insconv.image.scene_features import ImageFeatures
+from insconv.image.sparse_network import IMAGE_NETWORKS
 from insconv.models import InsConvNet
 from insconv.online.pipeline import OnlinePipeline, PipelineConfig
 from insconv.online.sources import IncrementalNetwork, PlainNetwork, incremental_from_model
@@ -28,15 +29,16 @@ def seq():
     return tiny_input(n=8)
 
 
-def _image_features() -> ImageFeatures:
+def _image_features(kind: str = "dense") -> ImageFeatures:
     torch.manual_seed(3)
-    net = ImageSegNet(width=4, depth=2)
-    with torch.no_grad():
-        net.train()(torch.rand(2, 3, 60, 80))  # non-trivial BatchNorm statistics
+    net = IMAGE_NETWORKS[kind](width=4, depth=2)
+    with torch.no_grad():  # non-trivial BatchNorm statistics
+        images = torch.rand(2, 3, 60, 80)
+        net.train()(images) if kind == "dense" else net.train().image_logits(images, torch.rand(2, 60, 80) < 0.5)
     return ImageFeatures(net, "test")
 
 
-def _pipeline(method: str, threshold: float, pixels: str = "all") -> OnlinePipeline:
+def _pipeline(method: str, threshold: float, pixels: str = "all", kind: str = "dense") -> OnlinePipeline:
     torch.manual_seed(0)
     model = InsConvNet(in_channels=3 + IMAGE2D_CHANNELS, m=4, levels=3, reps=1, embed_dim=4)
     plain = PlainNetwork(model)
@@ -44,7 +46,7 @@ def _pipeline(method: str, threshold: float, pixels: str = "all") -> OnlinePipel
     cfg = PipelineConfig(method=method, uncertainty=False, coarse_from=None, image2d_threshold=threshold,
                          refresh_every=0, image2d_pixels=pixels)  # fmt: skip
     return OnlinePipeline(cfg, net, tiny_recon(), clusterer=tiny_clusterer(), feature_names=FEATURES,
-                          image2d=_image_features())  # fmt: skip
+                          image2d=_image_features(kind))  # fmt: skip
 
 
 def _run(pipe, seq):
@@ -64,13 +66,16 @@ def _aggregate(seq, feats: ImageFeatures, new_only: bool = False) -> ViewAggrega
     recon = TSDFReconstructor(tiny_recon())
     for i in range(len(seq.frames)):
         fr = seq.frames.frame(i)
-        p = feats.probabilities([fr.color])[0]
         pix, grid = backproject_pixels(fr.depth, seq.frames.intrinsic, seq.frames.pose(i), tiny_recon().voxel_size)
         cs = recon.integrate(fr.depth, fr.color, seq.frames.intrinsic, seq.frames.pose(i))
         if new_only:
             keep = torch.from_numpy(np.isin(pack_grid(grid.numpy()), pack_grid(cs.grid)))
             pix, grid = pix[keep], grid[keep]
-        agg.add(grid, p.reshape(p.shape[0], -1)[:, pix].T)
+            values = feats.probabilities_at(fr.color, pix)  # the sparse form: of this pixel set
+        else:
+            p = feats.probabilities([fr.color])[0]
+            values = p.reshape(p.shape[0], -1)[:, pix].T
+        agg.add(grid, values)
     return agg
 
 
@@ -115,6 +120,15 @@ def test_new_pixels_only_aggregate_the_pixels_of_new_and_changed_voxels(seq):
     _assert_a_full_forward(pipe)
     with pytest.raises(ValueError, match="image2d_pixels must be one of"):
         PipelineConfig(image2d_pixels="some")
+
+
+def test_the_sparse_form_serves_the_new_pixels_as_one_set(seq):
+    """SCN's sparse form online: each frame's new pixels go through the sparse 2D network as one set."""
+    pipe = _pipeline("exact", threshold=0.0, pixels="new", kind="sparse")
+    _run(pipe, seq)
+    want = _aggregate(seq, pipe.image2d, new_only=True).query(torch.from_numpy(pipe.scene.grid)).numpy()
+    np.testing.assert_allclose(pipe.scene.image2d, want, atol=1e-5)
+    _assert_a_full_forward(pipe)
 
 
 def test_the_input_and_the_network_come_together(seq):

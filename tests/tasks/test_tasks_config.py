@@ -46,11 +46,12 @@ def test_every_option_composes(tmp_path, group):
 
 def test_model_loss_data_instantiate_with_primitive_hparams(tmp_path):
     for model in _options("model"):
-        loss = ["loss=image"] if model == "image2d" else []  # the 2D network takes the per-pixel loss
+        image = model.startswith("image2d")
+        loss = ["loss=image"] if image else []  # the 2D network takes the per-pixel loss
         cfg = compose_train(_base(tmp_path) + [f"model={model}", "model/scheduler=onecycle", "model/optimizer=adam"]
                             + loss)  # fmt: skip
         mod = instantiate(cfg.model, in_channels=3, loss=OmegaConf.to_container(cfg.loss, resolve=True))
-        size = "width" if model == "image2d" else "m"
+        size = "width" if image else "m"
         assert mod.hparams[size] == cfg.model[size] and isinstance(mod.hparams.optimizer, dict)
         assert mod.hparams.scheduler["_target_"].endswith("one_cycle")
     dm = instantiate(compose_train(_base(tmp_path) + ["data.features=[color,normal]"]).data)

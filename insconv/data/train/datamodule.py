@@ -320,6 +320,9 @@ class FrameDataModule(LightningDataModule):
             none). batch_size: frames per step; val_batch_size, num_workers, pin_memory,
             persistent_workers: DataLoader settings. seed: data randomness. synthetic,
             build_workers: the synthetic set to build.
+        pixel_masks: the pixels each frame brings new, for the sparse 2D network (an object with
+            ``ensure(sequences)`` and ``mask(scene, frame)``, built from ``data.pixel_masks``:
+            :class:`insconv.image.pixel_masks.PixelMasks`; computed in ``prepare_data``); None: none.
     """
 
     in_channels = 3
@@ -344,10 +347,12 @@ class FrameDataModule(LightningDataModule):
         max_scenes: int | None = None,
         synthetic: dict | None = None,
         build_workers: int = 2,
+        pixel_masks: Any = None,
     ) -> None:
         super().__init__()
         if dataset not in ("synthetic", "scannet"):
             raise ValueError(f"dataset: frames are read from synthetic | scannet roots, got {dataset!r}")
+        self.pixel_masks = pixel_masks
         if batch_size < 1 or val_batch_size < 1:
             raise ValueError("batch_size / val_batch_size: must be >= 1")
         self.dataset, self.root = dataset, Path(root)
@@ -367,6 +372,9 @@ class FrameDataModule(LightningDataModule):
     def prepare_data(self) -> None:
         if self.dataset == "synthetic":
             build_synthetic(self.root, self.synthetic, self.build_workers)
+        if self.pixel_masks is not None:
+            scans = ScanNetDataset(self.root)
+            self.pixel_masks.ensure([scans.frames(n) for split in self.split_names() for n in split])
 
     def split_names(self) -> tuple[list[str], list[str]]:
         """(train, val) scene names with a scan folder under ``root``."""
@@ -382,8 +390,9 @@ class FrameDataModule(LightningDataModule):
         scans = ScanNetDataset(self.root)
         train, val = self.split_names()
         self.train_set = FrameDataset([scans.frames(n) for n in train], self.frame_step, train=True, seed=self.seed,
-                                      augment=self.augment)  # fmt: skip
-        self.val_set = FrameDataset([scans.frames(n) for n in val], self.val_frame_step, train=False, seed=self.seed)
+                                      augment=self.augment, masks=self.pixel_masks)  # fmt: skip
+        self.val_set = FrameDataset([scans.frames(n) for n in val], self.val_frame_step, train=False, seed=self.seed,
+                                    masks=self.pixel_masks)  # fmt: skip
 
     def class_counts(self, num_classes: int = NUM_CLASSES) -> list[int]:
         """Labelled pixels per class over every 10th training frame."""
