@@ -1,8 +1,10 @@
 """SCN's sparse form against the dense 2D network on the pixels each frame brings new (those whose
 voxel the frame's TSDF change set adds or changes; cached masks, ``insconv.image.pixel_masks``),
 over the val scans: time per frame of the dense run on the whole frame, of the exact new-pixel
-form as served (``logits_at``) and of the sparse form on the pixel set, and the pixel mIoU / oAcc
-of each on those pixels' labels (the dense network on the whole frame for reference).
+form as served (``logits_at``) and of the sparse form on the pixel set (and again with that set's
+kernel maps and conv plans already built: what the engine's per-set bookkeeping costs), and the
+pixel mIoU / oAcc of each on those pixels' labels (the dense network on the whole frame for
+reference).
 
     .venv/bin/python bench/image2d_sparse.py --dense <2D ckpt> --sparse <sparse 2D ckpt>
 """
@@ -21,10 +23,13 @@ from insconv.data.datasets.scannet import ScanNetDataset
 from insconv.data.labels import NUM_CLASSES
 from insconv.image.new_pixels import logits_at
 from insconv.image.pixel_masks import PixelMasks
+from insconv.image.sparse_network import pixel_set
 from insconv.lit.checkpoint import read_image_network
 from insconv.metrics import SemanticMetrics
+from insconv.sparse import KernelMapCache
 
-ROWS = ("dense, whole frame", "dense, whole frame: new pixels", "exact new-pixel form", "sparse form")
+ROWS = ("dense, whole frame", "dense, whole frame: new pixels", "exact new-pixel form", "sparse form",
+        "sparse form, kernel maps given")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,13 +66,17 @@ def main(argv: list[str] | None = None) -> int:
                 t1 = time.perf_counter()
                 exact = logits_at(dense, image, mask).logits
                 t2 = time.perf_counter()
-                own = sparse.image_logits(image[None], mask[None])
+                coords, colors = pixel_set(image[None], mask[None])
+                cache = KernelMapCache()
+                own = sparse(coords, colors, cache)
                 t3 = time.perf_counter()
-            for row, dt in zip((ROWS[0], ROWS[2], ROWS[3]), (t1 - t0, t2 - t1, t3 - t2)):
+                sparse(coords, colors, cache)  # the maps and conv plans of this set built: the rest of the cost
+                t4 = time.perf_counter()
+            for row, dt in zip((ROWS[0], ROWS[2], ROWS[3], ROWS[4]), (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 times[row].append(dt)
             fractions.append(float(mask.float().mean()))
             metrics[ROWS[0]].update(whole.argmax(0).reshape(-1), labels.reshape(-1))
-            for row, logits in ((ROWS[1], whole[:, mask].T), (ROWS[2], exact), (ROWS[3], own)):
+            for row, logits in ((ROWS[1], whole[:, mask].T), (ROWS[2], exact), (ROWS[3], own), (ROWS[4], own)):
                 metrics[row].update(logits.argmax(1), labels[mask])
     dense_ms = 1e3 * np.median(times[ROWS[0]])
     print(f"{a.split} scans {', '.join(names)}: every {a.frame_step}th frame ({len(fractions)} frames), new pixels "

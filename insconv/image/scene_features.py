@@ -49,6 +49,9 @@ class ImageFeatures:
         if 2 * net.num_classes + 1 != IMAGE2D_CHANNELS:
             raise ValueError(f"2D network {checkpoint_tag}: {net.num_classes} classes, but the 3D input needs "
                              f"{(IMAGE2D_CHANNELS - 1) // 2} (data.image2d)")  # fmt: skip
+        if net.in_channels != 3:
+            raise ValueError(f"2D network {checkpoint_tag}: takes {net.in_channels} input channels, the frames give 3 "
+                             "(RGB)")  # fmt: skip
         if frame_step < 1 or batch_size < 1 or fill_radius < 0:
             raise ValueError("image2d: frame_step and batch_size must be >= 1, fill_radius >= 0")
         self.device = torch.device(device)

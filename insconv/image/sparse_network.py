@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from insconv.image.network import IMAGE_NET_KEYS, ImageSegNet
 from insconv.models.unet import BN_MOMENTUM
 from insconv.sparse import (
+    KernelMapCache,
     SparseBatchNorm,
     SparseDownConv3d,
     SparseLinear,
@@ -80,10 +81,11 @@ class SparsePixelNet(nn.Module):
         self.head = SparseLinear(chans[0], self.num_classes)
         self.to_pixels = SparseUpConv3d(self.num_classes, self.num_classes, bias=True)
 
-    def forward(self, coords: Tensor, colors: Tensor) -> Tensor:
+    def forward(self, coords: Tensor, colors: Tensor, cache: KernelMapCache | None = None) -> Tensor:
         """coords int32 [N, 4] ``(b, v, u, 0)`` (unique), colors float [N, in_channels] in [0, 1] -> logits
-        float [N, num_classes] in the order of ``coords``."""
-        pixels = SparseTensor(coords, colors - 0.5)
+        float [N, num_classes] in the order of ``coords``. ``cache``: kernel maps of these coords from
+        an earlier call (reused; default: built here)."""
+        pixels = SparseTensor(coords, colors - 0.5, cache=cache)
         x, skips = pixels, []
         for block in self.down:
             x = block(x)

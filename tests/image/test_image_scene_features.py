@@ -86,6 +86,8 @@ def test_a_mismatched_network_or_config_is_refused(scans, tmp_path):
     root, raw, ckpt = scans
     with pytest.raises(ValueError, match=r"5 classes, but the 3D input needs 20"):
         ImageFeatures(ImageSegNet(num_classes=5, width=4, depth=2), "x")
+    with pytest.raises(ValueError, match=r"takes 4 input channels, the frames give 3"):
+        ImageFeatures(ImageSegNet(in_channels=4, width=4, depth=2), "x")
     bad = tmp_path / "bad.pt"
     torch.save({"w": torch.zeros(2)}, bad)
     with pytest.raises(CheckpointError, match="not a 2D network state dict"):
@@ -119,3 +121,36 @@ def test_a_3d_network_trained_on_image_features_records_its_2d_network(scans):
     assert record["checkpoint"] == str(ckpt.resolve()) and record["fill_radius"] == 1
     assert record["checkpoint_tag"] == hashlib.sha1(ckpt.read_bytes()).hexdigest()[:12]
     assert record["network"] == {"in_channels": 3, "num_classes": 20, "width": 4, "depth": 2}
+
+
+def test_train_export_and_run_online_with_image_features(scans, tmp_path):
+    """The 2D-3D chain on tiny scans: the main job with image features trains, its export carries the
+    2D network it recorded, and the online pipeline runs from that artifact alone."""
+    import json
+
+    from hydra import compose, initialize_config_dir
+    from trainkit import CONF_DIR, compose_train
+
+    from insconv.tasks.export import export
+    from insconv.tasks.online import run
+    from insconv.tasks.train import train
+
+    root, raw, ckpt = scans
+    out = tmp_path / "train"
+    train(compose_train([
+        "experiment=synthetic_image2d", "data.dataset=scannet", f"data.root={raw}", f"data.raw_root={raw}",
+        f"data.cache_dir={root / 'cache'}", f"data.image2d.checkpoint={ckpt}", f"data.voxel_size={VOXEL}",
+        "data.max_voxels=null", "data.num_workers=0", "data.persistent_workers=false", "model.m=4",
+        "model.levels=2", "model.embed_dim=4", "logger=csv", "callbacks.progress_bar.refresh_rate=0",
+        "trainer.enable_model_summary=false", "trainer.max_epochs=1", "trainer.check_val_every_n_epoch=1",
+        "threads=1", f"paths.root_dir={out}", f"paths.output_dir={out}/run", f"hydra.run.dir={out}/run"]))  # fmt: skip
+    best = json.loads((out / "run" / "train.json").read_text())["best_checkpoint"]
+    art = tmp_path / "art"
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        export(compose("export", overrides=["export=quick", "threads=1", f"ckpt={best}", f"out_dir={art}"]))
+        cfg = compose("online", overrides=[f"artifact={art}", f"data.root={raw}", "online.methods=[ins_np]",
+                                           f"out_dir={tmp_path / 'online'}", "online.outputs.progress=false",
+                                           f"online.reconstruction.voxel_size={VOXEL}", "threads=1"])  # fmt: skip
+    summary = run(cfg)
+    assert summary["methods"]["ins_np"]["timing"]["stages_ms"]["image2d"] > 0
+    assert summary["methods"]["ins_np"]["metrics"]["miou"] is not None
