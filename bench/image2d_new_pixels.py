@@ -21,11 +21,11 @@ import numpy as np
 import torch
 
 from insconv.data.datasets.scannet import scan_frames
-from insconv.data.recon.tsdf import ReconstructionConfig, TSDFReconstructor
-from insconv.image import ImageSegNet, backproject_pixels
+from insconv.data.recon.tsdf import ReconstructionConfig
+from insconv.image import ImageSegNet
 from insconv.image.new_pixels import logits_at
+from insconv.image.pixel_masks import new_pixel_masks
 from insconv.lit.checkpoint import read_image_network
-from insconv.sparse.coords import pack_grid
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,17 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     seq = scan_frames(a.scan, max_frames=a.frames)
     if seq is None:
         raise SystemExit(f"{a.scan}: no frames")
-    rc = ReconstructionConfig(voxel_size=a.voxel_size)
-    recon = TSDFReconstructor(rc)
+    masks = new_pixel_masks(seq, ReconstructionConfig(voxel_size=a.voxel_size), changed=not a.new_only)
     rows = []
     for i in range(len(seq)):
-        fr, pose = seq.frame(i), seq.pose(i)
-        cs = recon.integrate(fr.depth, fr.color, seq.intrinsic, pose)
-        pix, grid = backproject_pixels(fr.depth, seq.intrinsic, pose, rc.voxel_size, rc.depth_min, rc.depth_max)
-        new = np.isin(pack_grid(grid.numpy()), pack_grid(cs.grid[cs.is_new] if a.new_only else cs.grid))
-        mask = torch.zeros(fr.depth.size, dtype=torch.bool)
-        mask[pix[torch.from_numpy(new)]] = True
-        mask = mask.reshape(fr.depth.shape)
+        fr, mask = seq.frame(i), torch.from_numpy(masks[i])
         image = torch.from_numpy(fr.color).permute(2, 0, 1).float() / 255.0
         t0 = time.perf_counter()
         with torch.no_grad():

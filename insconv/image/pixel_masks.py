@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from insconv.data.recon.tsdf import ReconstructionConfig, TSDFReconstructor
 from insconv.data.scene import FrameSequence
-from insconv.image.projection import backproject_pixels, voxel_keys
+from insconv.image.projection import backproject_pixels, hits_among
 
 
 def new_pixel_masks(sequence: FrameSequence, config: ReconstructionConfig, changed: bool = True) -> np.ndarray:
@@ -31,8 +31,7 @@ def new_pixel_masks(sequence: FrameSequence, config: ReconstructionConfig, chang
         cs = recon.integrate(fr.depth, fr.color, sequence.intrinsic, pose)
         pix, grid = backproject_pixels(fr.depth, sequence.intrinsic, pose, config.voxel_size, config.depth_min,
                                        config.depth_max)  # fmt: skip
-        wanted = torch.from_numpy(cs.grid if changed else cs.grid[cs.is_new])
-        keep = torch.isin(voxel_keys(grid), voxel_keys(wanted))
+        keep = hits_among(grid, torch.from_numpy(cs.grid if changed else cs.grid[cs.is_new]))
         out[i].reshape(-1)[pix[keep].numpy()] = True
     return out
 

@@ -26,6 +26,11 @@ def voxel_keys(grid: Tensor) -> Tensor:
     return pack_keys(torch.nn.functional.pad(grid.to(torch.int64), (1, 0)))
 
 
+def hits_among(grid: Tensor, voxels: Tensor) -> Tensor:
+    """bool [P]: which hit voxels int [P, 3] (of :func:`backproject_pixels`) are among ``voxels`` int [K, 3]."""
+    return torch.isin(voxel_keys(grid), voxel_keys(torch.as_tensor(voxels).to(grid.device)))
+
+
 def backproject_pixels(
     depth: Any,
     intrinsic: Any,

@@ -21,7 +21,7 @@ from insconv.data.datasets.scannet import scan_frames
 from insconv.data.scene import IMAGE2D_CHANNELS, FrameSequence
 from insconv.image.network import IMAGE_NET_KEYS, ImageSegNet
 from insconv.image.new_pixels import logits_at
-from insconv.image.projection import ViewAggregate, backproject_pixels, voxel_keys
+from insconv.image.projection import ViewAggregate, backproject_pixels, hits_among
 from insconv.image.sparse_network import IMAGE_NETWORKS, SparsePixelNet, network_kind
 from insconv.incremental.artifact import FILES, ArtifactError, check_positive_ints, check_state_dict, read_inputs
 
@@ -189,10 +189,13 @@ class ImageFeatures:
         return len(todo)
 
 
-def load_image_features(artifact: str | Path, device: str = "cpu", batch_size: int = 8) -> ImageFeatures | None:
+def load_image_features(artifact: str | Path, device: str = "cpu", batch_size: int = 8,
+                        inputs: tuple[dict, dict[str, Tensor] | None] | None = None
+                        ) -> ImageFeatures | None:  # fmt: skip
     """The image features of an exported artifact's ``image2d`` input (None: it has none), with
-    neither Lightning nor Hydra. Raises :class:`~insconv.incremental.artifact.ArtifactError`."""
-    inputs, state = read_inputs(artifact)
+    neither Lightning nor Hydra; ``inputs``: what :func:`read_inputs` gave for it, if read already.
+    Raises :class:`~insconv.incremental.artifact.ArtifactError`."""
+    inputs, state = read_inputs(artifact) if inputs is None else inputs
     if state is None:
         return None
     return ImageFeatures.from_record(inputs["image2d"], state, str(Path(artifact) / FILES["image2d"]), device,
@@ -242,7 +245,7 @@ class FrameViews:
             values, self.pixels = [], 0
             for i, (color, want) in enumerate(zip(colors, wanted)):
                 pix, grid = geometry[i]
-                keep = torch.isin(voxel_keys(grid), voxel_keys(torch.as_tensor(want).to(grid.device)))
+                keep = hits_among(grid, want)
                 geometry[i] = (pix[keep], grid[keep])
                 values.append(self.features.probabilities_at(color, pix[keep]))
                 self.pixels += int(keep.sum())

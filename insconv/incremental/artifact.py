@@ -183,6 +183,18 @@ def _read_json(path: Path) -> dict:
 def read_artifact(path: str | Path) -> tuple[dict, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """Check an artifact directory; returns ``(config, weights, neighbour tensors)``."""
     d = Path(path)
+    config = read_config(d)
+    try:
+        weights = load_file(str(d / FILES["weights"]))
+        neighbour = load_file(str(d / FILES["neighbour"]))
+    except Exception as e:  # noqa: BLE001 - safetensors raises several types
+        raise ArtifactError(f"{d}: cannot read safetensors ({e})") from e
+    return config, weights, neighbour
+
+
+def read_config(path: str | Path) -> dict:
+    """The ``config.json`` of an artifact directory, after checking its format and every file's checksum."""
+    d = Path(path)
     if not d.is_dir():
         raise ArtifactError(f"{d}: artifact directory not found")
     fmt_path = d / FILES["format"]
@@ -212,20 +224,14 @@ def read_artifact(path: str | Path) -> tuple[dict, dict[str, torch.Tensor], dict
             raise ArtifactError(f"{d / FILES['config']}: field {key!r} missing")
     if "image2d" in (config.get("inputs") or {}) and FILES["image2d"] not in sums:
         raise ArtifactError(f"{fmt_path}: no checksum for {FILES['image2d']} (config.json has an image2d network)")
-    try:
-        weights = load_file(str(d / FILES["weights"]))
-        neighbour = load_file(str(d / FILES["neighbour"]))
-    except Exception as e:  # noqa: BLE001 - safetensors raises several types
-        raise ArtifactError(f"{d}: cannot read safetensors ({e})") from e
-    return config, weights, neighbour
+    return config
 
 
 def read_inputs(path: str | Path) -> tuple[dict, dict[str, torch.Tensor] | None]:
     """The input record of an artifact (checksums checked; ``{}`` for an artifact without one)
     and the 2D network's state dict (None without the ``image2d`` input)."""
     d = Path(path)
-    config = read_artifact(d)[0]
-    inputs = config.get("inputs", {})
+    inputs = read_config(d).get("inputs", {})
     if not isinstance(inputs, dict):
         raise ArtifactError(f"{d / FILES['config']}: field 'inputs' must be a mapping")
     if "image2d" not in inputs:

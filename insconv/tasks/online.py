@@ -25,7 +25,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from insconv.data.train.groups import feature_channels
-from insconv.image.scene_features import ImageFeatures, load_image_features
+from insconv.image.scene_features import load_image_features
 from insconv.incremental.artifact import read_inputs
 from insconv.lit import load_model  # the Lightning-free checkpoint reader
 from insconv.models import NET_CONFIG_KEYS, InsConvNet
@@ -97,19 +97,12 @@ def network_factory(cfg: DictConfig) -> Callable[[str], IncrementalNetwork | Pla
     return make
 
 
-def online_features(cfg: DictConfig) -> tuple[str, ...]:
-    """The network's input features: ``online.features``, else the ones the artifact records, else colour."""
+def online_features(cfg: DictConfig, recorded: Mapping[str, Any] | None = None) -> tuple[str, ...]:
+    """The network's input features: ``online.features``, else the ones the artifact records
+    (``recorded``: its input record), else colour."""
     if cfg.online.get("features"):
         return tuple(cfg.online.features)
-    recorded = read_inputs(cfg.artifact)[0].get("features") if cfg.get("artifact") else None
-    return tuple(recorded or ("color",))
-
-
-def online_image_features(cfg: DictConfig) -> ImageFeatures | None:
-    """The 2D network of the ``image2d`` input: ``online.image2d``, else the one the artifact carries."""
-    if cfg.online.get("image2d"):
-        return instantiate(cfg.online.image2d)
-    return load_image_features(cfg.artifact, str(torch_device(cfg.get("device")))) if cfg.get("artifact") else None
+    return tuple((recorded or {}).get("features") or ("color",))
 
 
 def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None = None
@@ -119,8 +112,13 @@ def pipeline_factory(cfg: DictConfig, make_network: Callable[[str], Any] | None 
     oc = cfg.online
     make_network = make_network or network_factory(cfg)
     pipe_kw = OmegaConf.to_container(oc.pipeline, resolve=True)
-    image2d = online_image_features(cfg)  # one 2D network for every pipeline
-    features = online_features(cfg)
+    artifact = read_inputs(cfg.artifact) if cfg.get("artifact") else None  # its input record, read once
+    features = online_features(cfg, None if artifact is None else artifact[0])
+    if oc.get("image2d"):  # one 2D network for every pipeline: the configured one, else the artifact's
+        image2d = instantiate(oc.image2d)
+    else:
+        image2d = None if artifact is None else load_image_features(
+            cfg.artifact, str(torch_device(cfg.get("device"))), inputs=artifact)  # fmt: skip
 
     def make(method: str, uncertainty: bool, fusion: Mapping[str, Any] | None = None,
              **overrides: Any) -> OnlinePipeline:
